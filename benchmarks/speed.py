@@ -11,6 +11,8 @@ exported as npz), same size (embed 128, 1 layer, 1 head, K=6, timestep table of 
 - predict latency per env step at ``n_envs`` 1 and 16: ``model.predict`` with explicit rewards,
   deterministic, warm, rolling a real context (episode_start only on the first call); d3rlpy's
   stateful wrapper (one env, it has no batched inference) for reference;
+- the same DRDT3 predict after ``model.policy.compile()`` (torch.compile, inductor; opt-in for users),
+  with its one-off compile time per n_envs (``--no-compile`` skips it);
 - parameter counts next to the paper's table;
 - cProfile of one DRDT3 train step loop and predict loop (top functions by own time).
 
@@ -176,6 +178,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--predict-steps", type=int, default=200)
     parser.add_argument("--predict-repeats", type=int, default=3)
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd DRDT3 predict")
     parser.add_argument("--out", type=Path, default=RESULTS / "speed.json")
     parser.add_argument("--markdown-only", action="store_true", help="rewrite the .md from an existing --out")
     args = parser.parse_args()
@@ -275,6 +278,20 @@ def main() -> None:
         "predict n_envs=1": profile(lambda: predict_loop(drdt3, *rollout_inputs(buffer, 1, 200))),
         "predict n_envs=16": profile(lambda: predict_loop(drdt3, *rollout_inputs(buffer, 16, 200))),
     }
+    if not args.no_compile:
+        # Last, so that the profiles above are of the default (eager) model.
+        drdt3.policy.compile()
+        compiled = {}
+        for n in (1, 16):
+            t0 = time.perf_counter()
+            predict_loop(drdt3, *rollout_inputs(buffer, n, 3))  # compiles for this n_envs
+            compile_s = time.perf_counter() - t0
+            compiled[f"n_envs={n}"] = {**time_predict(drdt3, buffer, n, args.predict_steps, args.predict_repeats),
+                                       "compile_s": compile_s}
+        compiled["16_over_1"] = compiled["n_envs=16"]["ms_per_call"] / compiled["n_envs=1"]["ms_per_call"]
+        predict["DRDT3, policy.compile()"] = compiled
+        print(f"  predict DRDT3 compiled: 1 env {compiled['n_envs=1']['ms_per_call']:.2f} ms "
+              f"(compile {compiled['n_envs=1']['compile_s']:.0f} s)", flush=True)
     result["uptime_end"] = uptime()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
@@ -340,6 +357,14 @@ def to_markdown(r: dict) -> str:
     lines.append(f"- DRDT3 predict, 1 env: {one:.2f} ms wall (target < 2 ms): {'MET' if one < 2 else 'NOT met'}"
                  + ("" if one_cpu is None else f"; {one_cpu:.2f} ms CPU time: {'MET' if one_cpu < 2 else 'NOT met'}"))
     lines.append(f"- DRDT3 predict, 16 envs: {ratio:.2f}x the 1-env call (target < 4x): {'MET' if ratio < 4 else 'NOT met'}")
+    c = r["predict"].get("DRDT3, policy.compile()")
+    if c is not None:
+        one, one_cpu, ratio = c["n_envs=1"]["ms_per_call"], c["n_envs=1"]["cpu_ms_per_call"], c["16_over_1"]
+        lines.append(
+            f"- DRDT3 predict after `model.policy.compile()` (one-off compile {c['n_envs=1']['compile_s']:.0f} s for 1 env, "
+            f"{c['n_envs=16']['compile_s']:.0f} s more for 16 envs), 1 env: {one:.2f} ms wall: {'MET' if one < 2 else 'NOT met'}; "
+            f"{one_cpu:.2f} ms CPU time: {'MET' if one_cpu < 2 else 'NOT met'}; 16 envs {ratio:.2f}x the 1-env call: "
+            f"{'MET' if ratio < 4 else 'NOT met'}")
     lines += ["", "## Profile (cProfile, DRDT3)", ""]
     for name, prof in r["profile"].items():
         lines += [f"**{name}** (profiled total {prof['total_s']:.2f} s)", "",

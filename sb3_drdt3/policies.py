@@ -228,9 +228,11 @@ class SeqPolicy(BasePolicy):
         returns_to_go: th.Tensor,
         timesteps: th.Tensor,
         mask: th.Tensor,
+        last_only: bool = False,
     ) -> th.Tensor:
-        """DT3's coarse actions ``(B, K, act_dim)`` in ``[-1, 1]`` for raw windows ``(B, K, .)``."""
-        return self.dt3(*self.preprocess(states, actions, returns_to_go, timesteps), mask)
+        """DT3's coarse actions ``(B, K, act_dim)`` in ``[-1, 1]`` for raw windows ``(B, K, .)``
+        (``last_only``: the newest step's only, ``(B, act_dim)``)."""
+        return self.dt3(*self.preprocess(states, actions, returns_to_go, timesteps), mask, last_only=last_only)
 
     def act(
         self,
@@ -247,7 +249,7 @@ class SeqPolicy(BasePolicy):
         runs the reverse chain's mean path (start at 0, no injected noise), so the same inputs always
         give the same action, whatever else is in the batch.
         """
-        coarse = self.coarse_actions(states, actions, returns_to_go, timesteps, mask)[:, -1]
+        coarse = self.coarse_actions(states, actions, returns_to_go, timesteps, mask, last_only=True)
         if self.refiner is None:
             return coarse
         return self.refiner.sample(coarse, deterministic=deterministic)
@@ -355,19 +357,15 @@ class SeqPolicy(BasePolicy):
 
         k = self.context_len
         mask = np.arange(k)[None, :] >= (k - context.lengths)[:, None]
+        device = self.device  # (a property that walks the parameters: read it once)
         with th.inference_mode():
-            scaled = self.act(
-                th.as_tensor(context.states, device=self.device),
-                th.as_tensor(context.actions, device=self.device),
-                th.as_tensor(context.returns_to_go, device=self.device),
-                th.as_tensor(context.timesteps, device=self.device),
-                th.as_tensor(mask, device=self.device),
-                deterministic=deterministic,
-            )
+            # Through __call__ (forward = act), so that `policy.compile()` speeds up acting.
+            scaled = self(*(th.as_tensor(x, device=device) for x in (*context[:4], mask)), deterministic=deterministic)
         scaled_np = scaled.cpu().numpy()
         context.actions[:, -1] = scaled_np
-        actions = self.unscale_actions(scaled).cpu().numpy().reshape((-1, *self.action_space.shape))
-        actions = np.clip(actions, self.action_space.low, self.action_space.high)
+        low, high = self.action_space.low, self.action_space.high
+        actions = (low + 0.5 * (scaled_np.reshape(-1, *low.shape) + 1.0) * (high - low)).astype(self.action_space.dtype)
+        actions = np.clip(actions, low, high)
         if not vectorized:
             actions = actions.squeeze(axis=0)
         return actions, context
@@ -383,8 +381,19 @@ class SeqPolicy(BasePolicy):
         tensors = [th.as_tensor(x, device=self.device) for x in context[:4]]
         return self.unscale_actions(self.act(*tensors, th.as_tensor(mask, device=self.device), deterministic))
 
-    def forward(self, *args: Any, **kwargs: Any) -> th.Tensor:  # pragma: no cover - use act()
-        return self.act(*args, **kwargs)
+    def forward(
+        self,
+        states: th.Tensor,
+        actions: th.Tensor,
+        returns_to_go: th.Tensor,
+        timesteps: th.Tensor,
+        mask: th.Tensor,
+        deterministic: bool = False,
+    ) -> th.Tensor:
+        """:meth:`act`. :meth:`predict` calls the policy itself, so ``model.policy.compile()``
+        (PyTorch's ``nn.Module.compile``) compiles the acting path: after a one-off compilation it
+        runs several times faster on CPU, where one env step is dominated by per-op overhead."""
+        return self.act(states, actions, returns_to_go, timesteps, mask, deterministic)
 
 
 MlpSeqPolicy = SeqPolicy

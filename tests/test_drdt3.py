@@ -295,6 +295,28 @@ def test_deterministic_predict_is_reproducible_and_stochastic_is_not(episodes):
     assert len(samples) > 1
 
 
+def test_compiled_policy_acts_like_the_eager_one(episodes):
+    """``model.policy.compile()`` (nn.Module.compile) reaches predict; a counting dynamo backend
+    (no inductor code generation, so the test stays fast) proves the compiled graph is used."""
+    model = make_model(episodes)
+    model.learn(30)
+    eager = rollout_actions(model)
+    graphs = []
+
+    def counting_backend(gm, example_inputs):
+        graphs.append(gm)
+        return gm.forward
+
+    th._dynamo.reset()
+    model.policy.compile(backend=counting_backend)
+    try:
+        compiled = rollout_actions(model)
+    finally:
+        th._dynamo.reset()
+    assert graphs, "predict did not go through the compiled module"
+    np.testing.assert_allclose(compiled, eager, atol=1e-5, rtol=0)
+
+
 def test_context_isolation_between_envs(episodes):
     """Env 1 resets mid-episode; env 0's actions equal those of env 0 run alone."""
     model = make_model(episodes)

@@ -134,7 +134,35 @@ def test_samples_in_bounds(deterministic):
     assert out.shape == (256, A) and torch.isfinite(out).all() and out.abs().max() <= 1.0
 
 
+@pytest.mark.parametrize("conditioning", ["adaln", "in_context"])
+def test_sample_is_the_ddpm_reverse_chain(conditioning):
+    """sample() == a hand-written DDPM reverse chain (paper Alg. 2 with the posterior std), built from
+    the betas alone and calling the approximator one step at a time; same noise draws."""
+    torch.manual_seed(3)
+    ref = DiffusionRefiner(A, n_steps=5, conditioning=conditioning).double()
+    perturb(ref.model, std=0.05)
+    coarse = (torch.rand(6, A, dtype=torch.float64) * 2 - 1) * 0.8
+    betas = vp_beta_schedule(5).double()
+    alphas, abar = 1 - betas, torch.cumprod(1 - betas, 0)
+    for deterministic in (True, False):
+        z = torch.randn((5, 6, A), generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+        a = torch.zeros(6, A, dtype=torch.float64) if deterministic else z[0]
+        with torch.no_grad():
+            for i in range(5, 0, -1):  # i = N..1
+                eps = ref.model(a, torch.full((6,), i), coarse)
+                a0 = ((a - (1 - abar[i - 1]).sqrt() * eps) / abar[i - 1].sqrt()).clamp(-1, 1)
+                abar_prev = abar[i - 2] if i > 1 else torch.tensor(1.0, dtype=torch.float64)
+                mean = (abar_prev.sqrt() * betas[i - 1] * a0 + alphas[i - 1].sqrt() * (1 - abar_prev) * a) / (1 - abar[i - 1])
+                std = (betas[i - 1] * (1 - abar_prev) / (1 - abar[i - 1])).sqrt()
+                a = mean + (0.0 if deterministic or i == 1 else std * z[i - 1])  # z[0] started the chain
+            expected = a.clamp(-1, 1)
+            got = ref.sample(coarse, deterministic=deterministic, generator=torch.Generator().manual_seed(7))
+        assert (expected.abs() < 1).float().mean() > 0.3  # not only a comparison of clamped constants
+        torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)
+
+
 def test_deterministic_sampling_reproducible_and_row_independent():
+    torch.manual_seed(0)
     ref = DiffusionRefiner(A)
     perturb(ref.model, std=0.1)
     coarse = torch.rand(9, A) * 2 - 1

@@ -42,6 +42,10 @@ def test_shape_and_range(sequence_model):
     assert out.shape == (3, K, ACT)
     assert out.abs().max() <= 1.0
     torch.testing.assert_close(out, model(s, a, r, t).detach())  # mask=None == all real
+    mask = torch.ones(3, K, dtype=torch.bool)
+    mask[0, :2] = False
+    with torch.no_grad():  # the acting path (head on the newest state token only) == the full output's last step
+        torch.testing.assert_close(model(s, a, r, t, mask, last_only=True), model(s, a, r, t, mask)[:, -1])
 
 
 @pytest.mark.parametrize("sequence_model", MODELS)

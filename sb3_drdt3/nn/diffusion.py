@@ -34,8 +34,14 @@ def vp_beta_schedule(n_steps: int, beta_min: float = 0.1, beta_max: float = 10.0
     return (1.0 - alphas).float()
 
 
-def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    return x * (1 + scale) + shift
+def _norm(x: torch.Tensor) -> torch.Tensor:
+    """DiT's LayerNorm without affine parameters (adaLN supplies scale and shift), eps 1e-6."""
+    return F.layer_norm(x, x.shape[-1:], eps=1e-6)
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale_plus_one: torch.Tensor) -> torch.Tensor:
+    """adaLN modulation ``x * (1 + scale) + shift``; takes ``1 + scale`` (precomputed once per condition)."""
+    return torch.addcmul(shift, x, scale_plus_one)
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -66,18 +72,27 @@ class ConditionEmbedder(nn.Module):
     def forward(self, i: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
         return self.mlp(torch.cat((self.step_embed(i).to(coarse.dtype), coarse), dim=-1))
 
+    def all_steps(self, steps: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
+        """The conditions of every step for every row: steps (N,), coarse (B,A) -> (N, B, hidden)."""
+        N, B = steps.shape[0], coarse.shape[0]
+        step = self.step_embed(steps).to(coarse.dtype)[:, None].expand(N, B, -1)
+        return self.mlp(torch.cat((step, coarse.expand(N, B, -1)), dim=-1))
+
 
 class GatedMLP(nn.Module):
-    """Linear_out(GELU(Linear_a(u)) * Linear_b(u)), width dim -> M*dim -> dim."""
+    """Linear_out(GELU(Linear_a(u)) * Linear_b(u)), width dim -> M*dim -> dim.
+
+    ``Linear_a`` and ``Linear_b`` are the two halves of one ``fc_in`` (one matmul for both).
+    """
 
     def __init__(self, dim: int, expansion: int = 2) -> None:
         super().__init__()
-        self.fc_a = nn.Linear(dim, expansion * dim)
-        self.fc_b = nn.Linear(dim, expansion * dim)
+        self.fc_in = nn.Linear(dim, 2 * expansion * dim)  # [Linear_a; Linear_b]
         self.fc_out = nn.Linear(expansion * dim, dim)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
-        return self.fc_out(F.gelu(self.fc_a(u)) * self.fc_b(u))
+        a, b = self.fc_in(u).chunk(2, dim=-1)
+        return self.fc_out(F.gelu(a) * b)
 
 
 class PlainMLP(nn.Module):
@@ -96,19 +111,26 @@ def _make_mlp(mlp: str, dim: int, expansion: int) -> nn.Module:
     return GatedMLP(dim, expansion) if mlp == "gated" else PlainMLP(dim, expansion)
 
 
+Modulation = tuple[torch.Tensor, ...]
+
+
 class AdaLNBlock(nn.Module):
     """h + gate(c) * MLP(LN(h) * (1 + scale(c)) + shift(c)). h, c (B,H) -> (B,H)."""
 
     def __init__(self, hidden_dim: int, mlp: nn.Module) -> None:
         super().__init__()
-        self.norm = nn.LayerNorm(hidden_dim, elementwise_affine=False, eps=1e-6)
         self.mlp = mlp
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, 3 * hidden_dim))
 
-    def forward(self, h: torch.Tensor, c: torch.Tensor, mod: torch.Tensor | None = None) -> torch.Tensor:
-        """``mod`` (B,3H): ``self.modulation(c)`` when already computed (the sampler batches it)."""
-        shift, scale, gate = (self.modulation(c) if mod is None else mod).chunk(3, dim=-1)
-        return h + gate * self.mlp(modulate(self.norm(h), shift, scale))
+    def modulate_params(self, c: torch.Tensor) -> Modulation:
+        """``(shift, 1 + scale, gate)``, each (..., H), for conditions c (..., H)."""
+        shift, scale, gate = self.modulation(c).chunk(3, dim=-1)
+        return shift, 1.0 + scale, gate
+
+    def forward(self, h: torch.Tensor, c: torch.Tensor, mod: Modulation | None = None) -> torch.Tensor:
+        """``mod``: ``self.modulate_params(c)`` when already computed (the sampler batches it)."""
+        shift, scale_plus_one, gate = self.modulate_params(c) if mod is None else mod
+        return torch.addcmul(h, gate, self.mlp(modulate(_norm(h), shift, scale_plus_one)))
 
 
 class PreNormBlock(nn.Module):
@@ -128,13 +150,17 @@ class AdaLNFinalLayer(nn.Module):
 
     def __init__(self, hidden_dim: int, act_dim: int) -> None:
         super().__init__()
-        self.norm = nn.LayerNorm(hidden_dim, elementwise_affine=False, eps=1e-6)
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, 2 * hidden_dim))
         self.linear = nn.Linear(hidden_dim, act_dim)
 
-    def forward(self, h: torch.Tensor, c: torch.Tensor, mod: torch.Tensor | None = None) -> torch.Tensor:
-        shift, scale = (self.modulation(c) if mod is None else mod).chunk(2, dim=-1)
-        return self.linear(modulate(self.norm(h), shift, scale))
+    def modulate_params(self, c: torch.Tensor) -> Modulation:
+        """``(shift, 1 + scale)``, each (..., H), for conditions c (..., H)."""
+        shift, scale = self.modulation(c).chunk(2, dim=-1)
+        return shift, 1.0 + scale
+
+    def forward(self, h: torch.Tensor, c: torch.Tensor, mod: Modulation | None = None) -> torch.Tensor:
+        shift, scale_plus_one = self.modulate_params(c) if mod is None else mod
+        return self.linear(modulate(_norm(h), shift, scale_plus_one))
 
 
 class NoiseApproximator(nn.Module):
@@ -191,9 +217,12 @@ class NoiseApproximator(nn.Module):
         nearly blind to it for thousands of steps (refined actions then follow the marginal action
         distribution instead of the coarse action).
         """
+        gated_inputs = {id(m.fc_in) for m in self.modules() if isinstance(m, GatedMLP)}
         for module in self.modules():
             if isinstance(module, nn.Linear):
-                nn.init.xavier_uniform_(module.weight)
+                # GatedMLP's fused [Linear_a; Linear_b]: xavier per half, as two separate layers
+                for weight in module.weight.chunk(2) if id(module) in gated_inputs else [module.weight]:
+                    nn.init.xavier_uniform_(weight)
                 nn.init.zeros_(module.bias)
         zero = [self.final[-1]] if self.conditioning == "in_context" else [self.final.linear]
         if self.conditioning == "adaln":
@@ -205,17 +234,17 @@ class NoiseApproximator(nn.Module):
     def forward(self, x: torch.Tensor, i: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.denoise(x, self.cond_embed(i, cond))
 
-    def modulations(self, c: torch.Tensor) -> list[torch.Tensor]:
-        """The adaLN modulations of every block and the final layer for conditions c (B,H).
+    def modulations(self, c: torch.Tensor) -> list[Modulation]:
+        """The adaLN modulations of every block and the final layer for conditions c (..., H).
 
         They depend on the condition only, so the sampler computes them once for all steps.
         """
         if self.conditioning != "adaln":
             return []
-        return [block.modulation(c) for block in self.blocks] + [self.final.modulation(c)]
+        return [block.modulate_params(c) for block in self.blocks] + [self.final.modulate_params(c)]
 
     def denoise(
-        self, x: torch.Tensor, c: torch.Tensor, mods: list[torch.Tensor] | None = None
+        self, x: torch.Tensor, c: torch.Tensor, mods: list[Modulation] | None = None
     ) -> torch.Tensor:
         """eps_hat (B,A) from the noisy action x (B,A) and the embedded condition c (B,H).
 
@@ -312,6 +341,13 @@ class DiffusionRefiner(nn.Module):
         for name, value in buffers.items():
             self.register_buffer(name, value.float())
         self.register_buffer("steps", torch.arange(1, n_steps + 1), persistent=False)
+        # The reverse chain's per-step constants as Python floats: a scalar op instead of an index op.
+        self._reverse_coefs = [
+            tuple(float(buffers[name][idx]) for name in (
+                "sqrt_recip_alphas_cumprod", "sqrt_recipm1_alphas_cumprod",
+                "posterior_mean_coef1", "posterior_mean_coef2", "posterior_std"))
+            for idx in range(n_steps)
+        ]
 
     def q_sample(self, a0: torch.Tensor, i: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """a^i = sqrt(abar_i) a^0 + sqrt(1 - abar_i) eps. a0, noise (B,A); i (B,) in 1..N."""
@@ -345,11 +381,14 @@ class DiffusionRefiner(nn.Module):
         ``deterministic=True`` follows the chain's mean path: a^N = 0 and no noise at any step, so
         the output is a fixed function of ``coarse`` (reproducible, independent of the batch).
         """
-        B, N = coarse.shape[0], self.n_steps
-        # The condition of every step is embedded in one batched call: (N*B, H) -> (N, B, H).
-        c_all = self.model.cond_embed(self.steps.repeat_interleave(B), coarse.repeat(N, 1))
-        mods_all = [m.view(N, B, -1) for m in self.model.modulations(c_all)]
-        c_all = c_all.view(N, B, -1)
+        N = self.n_steps
+        # The condition of every step, and its adaLN modulations, in one batched call each:
+        # (N, B, H) -> N tensors (B, H), one per step.
+        c_all = self.model.cond_embed.all_steps(self.steps, coarse)
+        c_per_step = c_all.unbind(0)
+        # mods_per_step[idx][layer]: that layer's modulation tuple at step idx (none without adaLN)
+        per_layer = [[t.unbind(0) for t in mod] for mod in self.model.modulations(c_all)]
+        mods_per_step = [[tuple(t[idx] for t in mod) for mod in per_layer] or None for idx in range(N)]
         if deterministic:
             a = torch.zeros_like(coarse)
         else:
@@ -357,11 +396,12 @@ class DiffusionRefiner(nn.Module):
             z = torch.randn((N, *coarse.shape), generator=generator, device=coarse.device, dtype=coarse.dtype)
             a = z[0]
         for idx in reversed(range(N)):
-            eps = self.model.denoise(a, c_all[idx], [m[idx] for m in mods_all])
-            a0 = self.sqrt_recip_alphas_cumprod[idx] * a - self.sqrt_recipm1_alphas_cumprod[idx] * eps
+            recip, recipm1, coef1, coef2, std = self._reverse_coefs[idx]
+            eps = self.model.denoise(a, c_per_step[idx], mods_per_step[idx])
+            a0 = torch.add(a, eps, alpha=-recipm1 / recip).mul_(recip)  # sqrt(1/abar) a - sqrt(1/abar - 1) eps
             if self.clip_denoised:
-                a0 = a0.clamp(-1.0, 1.0)
-            a = self.posterior_mean_coef1[idx] * a0 + self.posterior_mean_coef2[idx] * a
+                a0 = a0.clamp_(-1.0, 1.0)
+            a = torch.add(a0.mul_(coef1), a, alpha=coef2)  # posterior mean
             if idx > 0 and not deterministic:
-                a = a + self.posterior_std[idx] * z[idx]
+                a = a.add_(z[idx], alpha=std)
         return a.clamp(-1.0, 1.0)

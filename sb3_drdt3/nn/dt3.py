@@ -120,17 +120,19 @@ class DT3(nn.Module):
         returns_to_go: torch.Tensor,
         timesteps: torch.Tensor,
         mask: torch.Tensor | None = None,
+        last_only: bool = False,
     ) -> torch.Tensor:
         """states (B,K,obs_dim), actions (B,K,act_dim) in [-1,1], returns_to_go (B,K), timesteps (B,K)
-        long, mask (B,K) bool (True = real step; left padding) -> coarse actions (B,K,act_dim) in [-1,1].
+        long, mask (B,K) bool (True = real step; left padding) -> coarse actions (B,K,act_dim) in [-1,1],
+        or with ``last_only`` only the newest step's (B,act_dim) (acting: the head runs on one token).
         """
         B, K = states.shape[:2]
         token_mask = None if mask is None else mask.bool().repeat_interleave(3, dim=1)  # (B,3K)
         h = self.embed(states, actions, returns_to_go, timesteps, mask)
         for block in self.blocks:
             h = block(h, token_mask)
-        h = self.ln_f(h).view(B, K, 3, self.embed_dim)
-        return torch.tanh(self.action_head(h[:, :, 1]))
+        h_state = h.view(B, K, 3, self.embed_dim)[:, -1 if last_only else slice(None), 1]  # state tokens
+        return torch.tanh(self.action_head(self.ln_f(h_state)))
 
     def num_parameters(self, trainable_only: bool = True) -> int:
         return num_parameters(self, trainable_only)

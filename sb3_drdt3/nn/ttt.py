@@ -73,8 +73,10 @@ def _layer_norm_l2_grad(
 
 def _apply_state(x: torch.Tensor, W: torch.Tensor) -> torch.Tensor:
     """x @ W per head. x (B,H,C,d); W (H,d,d) shared by the batch, or (B,H,d,d)."""
+    if W.dim() == 4 or not (torch.is_grad_enabled() and W.requires_grad):
+        return x @ W  # (broadcasting matmul: one cheap call when no gradient is needed)
     # einsum, not broadcasting matmul: the latter's backward materialises a (B,H,d,d) gradient
-    return torch.einsum("bhcd,hde->bhce" if W.dim() == 3 else "bhcd,bhde->bhce", x, W)
+    return torch.einsum("bhcd,hde->bhce", x, W)
 
 
 class TTTLinear(nn.Module):
@@ -157,7 +159,7 @@ class TTTLinear(nn.Module):
         pad = n * C - L
 
         real = torch.ones(B, L, dtype=torch.bool, device=x.device) if mask is None else mask.bool()
-        lr = torch.sigmoid(torch.einsum("bld,hd->bhl", x, self.lr_weight) + self.lr_bias[:, None])
+        lr = torch.sigmoid(F.linear(x, self.lr_weight, self.lr_bias)).transpose(1, 2)  # (B,H,L)
         lr = torch.where(real[:, None, :], lr * (self.base_lr / d), 0.0)
 
         q, k, v = self.qkv_proj(x).view(B, L, 3, H, d).permute(2, 0, 3, 1, 4)  # 3 x (B,H,L,d)
