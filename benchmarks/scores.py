@@ -12,6 +12,8 @@ Algorithms (``--algos``):
   "w/o adaLN" noise-approximator ablation: the coarse action is concatenated to the noisy action);
 - ``dt``, ``dt3``, ``drdt3``: sb3_drdt3's presets (embed 128, 1 layer, 1 head, K=6, dropout 0.1,
   AdamW lr ``--learning-rate``, linear warm-up ``--warmup-steps``, return scale 1000);
+- ``dt3_l2``, ``dt_l1``, ``drdt3_gpt``, ``drdt3_clip1`` (diagnostics): one ingredient swapped between
+  DT and DT3/DRDT3 (the action loss, the sequence block, the grad-norm clip); see ``VARIANTS``;
 - ``bc``: behaviour cloning written here: MLP 11-256-256-3 (ReLU, tanh output), states normalised
   with the dataset's mean/std, MSE on actions, Adam at ``--learning-rate``, uniform transitions;
 - ``d3rlpy_dt``, ``d3rlpy_td3bc``, ``d3rlpy_iql``: d3rlpy 2.8.1 run from its own venv
@@ -56,7 +58,19 @@ DATASETS = {
     "hopper-medium-expert": "d4rl-local/hopper/medium-expert-v0",
     "hopper-expert": "d4rl-local/hopper/expert-v0",
 }
-OURS = ("dt", "dt3", "drdt3", "drdt3_incontext")
+# sb3_drdt3 runs: algorithm class name, extra algorithm kwargs, extra policy kwargs. The last four are
+# diagnostics for "why does DRDT3 not beat DT here": they swap one ingredient between DT and DT3.
+VARIANTS = {
+    "dt": ("DT", {}, {}),
+    "dt3": ("DT3", {}, {}),
+    "drdt3": ("DRDT3", {}, {}),
+    "drdt3_incontext": ("DRDT3", {}, {"refiner_kwargs": {"conditioning": "in_context"}}),
+    "dt3_l2": ("DT3", {"dt3_loss": "l2"}, {}),
+    "dt_l1": ("DT", {"dt3_loss": "l1"}, {}),
+    "drdt3_gpt": ("DRDT3", {}, {"sequence_model": "gpt"}),
+    "drdt3_clip1": ("DRDT3", {"max_grad_norm": 1.0}, {}),
+}
+OURS = tuple(VARIANTS)
 PEERS = ("d3rlpy_dt", "d3rlpy_td3bc", "d3rlpy_iql")
 ALGOS = ("bc", *OURS, *PEERS)
 # D4RL's hopper constants (reference.md); the local datasets store the same ref_min/ref_max scores.
@@ -68,6 +82,10 @@ LABELS = {
     "dt3": "DT3 (sb3_drdt3)",
     "drdt3": "DRDT3 (sb3_drdt3)",
     "drdt3_incontext": "DRDT3, in-context conditioning (paper's w/o-adaLN ablation)",
+    "dt3_l2": "DT3 with DT's MSE loss (diagnostic)",
+    "dt_l1": "DT with DT3's L1 loss (diagnostic)",
+    "drdt3_gpt": "DRDT3 with GPT-2 blocks (diagnostic)",
+    "drdt3_clip1": "DRDT3, grad clip 1.0 instead of 0.25 (diagnostic)",
     "d3rlpy_dt": "DT (d3rlpy 2.8.1)",
     "d3rlpy_td3bc": "TD3+BC (d3rlpy 2.8.1)",
     "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
@@ -124,14 +142,13 @@ def run_ours(spec: dict) -> dict:
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_drdt3 import DRDT3, DT, DT3
+    import sb3_drdt3
     from sb3_drdt3.evaluation import evaluate
 
     th.set_num_threads(spec["threads"])
-    cls = {"dt": DT, "dt3": DT3, "drdt3": DRDT3, "drdt3_incontext": DRDT3}[spec["algo"]]
-    policy_kwargs = dict(embed_dim=128, n_layers=1, n_heads=1, dropout=0.1)
-    if spec["algo"] == "drdt3_incontext":
-        policy_kwargs["refiner_kwargs"] = dict(conditioning="in_context")
+    cls_name, algo_kwargs, extra_policy_kwargs = VARIANTS[spec["algo"]]
+    cls = getattr(sb3_drdt3, cls_name)
+    policy_kwargs = dict(embed_dim=128, n_layers=1, n_heads=1, dropout=0.1, **extra_policy_kwargs)
     every = max(1, spec["steps"] // 20)
 
     class LossRecorder(BaseCallback):
@@ -159,6 +176,7 @@ def run_ours(spec: dict) -> dict:
         return_scale=1000.0,
         device="cpu",
         policy_kwargs=policy_kwargs,
+        **algo_kwargs,
     )
     model._init_from_buffer(model._get_buffer())
     load_s = time.perf_counter() - t0
