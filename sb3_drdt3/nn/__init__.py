@@ -9,6 +9,7 @@ from .diffusion import (
     NoiseApproximator,
     vp_beta_schedule,
 )
+from .dropout import Dropout
 from .dt3 import DT3
 from .mamba import MambaLayer
 from .ttt import TTTLinear
@@ -21,6 +22,7 @@ __all__ = [
     "AttentionTTTBlock",
     "CausalSelfAttention",
     "DiffusionRefiner",
+    "Dropout",
     "GPTBlock",
     "GatedMLPNoiseApproximator",
     "MLPNoiseApproximator",

@@ -6,6 +6,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .dropout import Dropout
+
 
 class CausalSelfAttention(nn.Module):
     """Masked multi-head self-attention over a left-padded sequence.
@@ -25,7 +27,7 @@ class CausalSelfAttention(nn.Module):
         self.dropout = dropout
         self.c_attn = nn.Linear(d_model, 3 * d_model)
         self.c_proj = nn.Linear(d_model, d_model)
-        self.resid_dropout = nn.Dropout(dropout)
+        self.resid_dropout = Dropout(dropout)
         self.register_buffer(
             "causal", torch.ones(max_len, max_len, dtype=torch.bool).tril(), persistent=False
         )

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from .attention import CausalSelfAttention
+from .dropout import Dropout
 from .mamba import MambaLayer
 from .ttt import TTTLinear
 
@@ -25,7 +26,7 @@ class MLP(nn.Module):
         self.c_fc = nn.Linear(d_model, 4 * d_model)
         self.gelu = nn.GELU()
         self.c_proj = nn.Linear(4 * d_model, d_model)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         for lin in (self.c_fc, self.c_proj):
             nn.init.normal_(lin.weight, std=0.02)
             nn.init.zeros_(lin.bias)
@@ -65,7 +66,7 @@ class AttentionTTTBlock(nn.Module):
         self.attn = CausalSelfAttention(d_model, n_heads, dropout)
         self.ln_1 = nn.LayerNorm(d_model)
         self.ttt = TTTLinear(d_model, **ttt_kwargs)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.ln_2 = nn.LayerNorm(d_model)
         self.ttt_form = "dual"
 
@@ -85,7 +86,7 @@ class AttentionMambaBlock(nn.Module):
         self.attn = CausalSelfAttention(d_model, n_heads, dropout)
         self.ln_1 = nn.LayerNorm(d_model)
         self.mamba = MambaLayer(d_model, **(mamba_kwargs or {}))
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.ln_2 = nn.LayerNorm(d_model)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from .blocks import AttentionMambaBlock, AttentionTTTBlock, GPTBlock
+from .dropout import Dropout
 from .utils import num_parameters
 
 SEQUENCE_MODELS = ("attention_ttt", "gpt", "attention_mamba")
@@ -62,7 +63,7 @@ class DT3(nn.Module):
         for module in (self.embed_return, self.embed_state, self.embed_action):
             nn.init.zeros_(module.bias)
         self.embed_ln = nn.LayerNorm(embed_dim)
-        self.drop = nn.Dropout(dropout)
+        self.drop = Dropout(dropout)
 
         if sequence_model == "attention_ttt":
             ttt_kwargs = {

@@ -1,0 +1,48 @@
+"""Dropout with a cheaper random mask on CPU.
+
+On CPU, ``torch.nn.Dropout`` draws one Bernoulli sample per element, and that draw is the single
+most expensive op of a DRDT3 training step at batch 256 (about 10 ms for a (256, 18, 128)
+activation: 20 % of the step, more than all Linear layers' forward). :class:`Dropout` draws 64
+random bits per four elements instead and keeps element ``j`` when its 16-bit integer is at
+least ``round(p * 2**16)`` below the minimum; the mask costs about 4x less. The drop probability is
+therefore ``p`` rounded to a multiple of ``2**-16`` (0.1 -> 0.100006). Kept elements are scaled by
+``1 / (1 - p)`` as in ``torch.nn.Dropout``, and the masks come from torch's default generator, so
+``torch.manual_seed`` makes them reproducible. On other devices it is ``torch.nn.functional.dropout``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+_LEVELS = 1 << 16
+
+
+def dropout_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
+    """A bool tensor of ``shape``, True (keep) with probability ``1 - round(p * 2**16) / 2**16``."""
+    n = shape.numel()
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), 2**63 - 1)
+    threshold = -(_LEVELS // 2) + round(p * _LEVELS)  # int16 values below it are dropped
+    return (bits.view(torch.int16)[:n] >= threshold).view(shape)
+
+
+class Dropout(nn.Module):
+    """Inverted dropout, ``(...) -> (...)``; see the module docstring for how the mask is drawn."""
+
+    def __init__(self, p: float = 0.1) -> None:
+        super().__init__()
+        if not 0.0 <= p < 1.0:
+            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        self.p = p
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.p == 0.0:
+            return x
+        if x.device.type != "cpu":
+            return F.dropout(x, self.p, training=True)
+        keep = round(self.p * _LEVELS) / _LEVELS
+        return x * dropout_mask(x.shape, self.p, x.device) * (1.0 / (1.0 - keep))
+
+    def extra_repr(self) -> str:
+        return f"p={self.p}"

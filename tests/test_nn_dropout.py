@@ -1,0 +1,49 @@
+"""The CPU dropout: drop rate, scaling, gradient, reproducibility, identity in eval mode."""
+
+import math
+
+import pytest
+import torch
+
+from sb3_drdt3.nn import Dropout
+
+
+@pytest.mark.parametrize("p", [0.1, 0.5, 0.03])
+def test_drop_rate_and_scaling(p):
+    torch.manual_seed(0)
+    n = 1_000_003  # not a multiple of 4: the last 64-bit draw is only partly used
+    x = torch.rand(n) + 1.0
+    y = Dropout(p).train()(x)
+    dropped = y == 0
+    sigma = math.sqrt(p * (1 - p) / n)
+    assert abs(dropped.float().mean().item() - p) < 5 * sigma + 2**-16
+    torch.testing.assert_close(y[~dropped], x[~dropped] / (1 - p), rtol=1e-4, atol=0)
+    # every one of the four 16-bit lanes of a 64-bit draw drops at rate p (no biased sign bit)
+    lanes = dropped[: n - n % 4].view(-1, 4).float().mean(0)
+    assert (lanes - p).abs().max().item() < 5 * math.sqrt(p * (1 - p) / (n // 4)) + 2**-16
+
+
+def test_gradient_is_the_mask_scaled():
+    torch.manual_seed(1)
+    x = torch.rand(64, 18, 32, requires_grad=True)
+    y = Dropout(0.2).train()(x + 1.0)
+    y.sum().backward()
+    keep = y.detach() != 0
+    torch.testing.assert_close(x.grad, keep.float() / (1 - 0.2), rtol=1e-4, atol=0)
+
+
+def test_seeded_masks_repeat_and_fresh_masks_differ():
+    x = torch.ones(10_000)
+    drop = Dropout(0.1).train()
+    torch.manual_seed(3)
+    a, b = drop(x), drop(x)
+    torch.manual_seed(3)
+    assert torch.equal(drop(x), a) and not torch.equal(a, b)
+
+
+def test_eval_mode_and_zero_p_are_the_identity():
+    x = torch.randn(5, 7)
+    assert Dropout(0.5).eval()(x) is x
+    assert Dropout(0.0).train()(x) is x
+    with pytest.raises(ValueError, match="dropout probability"):
+        Dropout(1.0)
