@@ -311,6 +311,18 @@ def run_peer(spec: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- driver
+def _commit() -> str:
+    """The sb3_drdt3 commit the run used ("+dirty" when the working tree had changes)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=ROOT, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "../sb3_drdt3"], capture_output=True,
+                               text=True, cwd=ROOT).stdout.strip()
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def run_one(spec: dict) -> dict:
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     load_before = os.getloadavg()
@@ -329,6 +341,7 @@ def run_one(spec: dict) -> dict:
     return {
         **spec,
         "budget": {"steps": spec["steps"], "batch_size": spec["batch_size"]},
+        "commit": _commit(),
         "started_at": started,
         "wall_s": wall_s,
         "loadavg_before": load_before,
