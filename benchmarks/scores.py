@@ -325,6 +325,7 @@ def _commit() -> str:
 
 def run_one(spec: dict) -> dict:
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    commit = _commit()  # at the start: the code this process imports now
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     try:
@@ -341,7 +342,7 @@ def run_one(spec: dict) -> dict:
     return {
         **spec,
         "budget": {"steps": spec["steps"], "batch_size": spec["batch_size"]},
-        "commit": _commit(),
+        "commit": commit,
         "started_at": started,
         "wall_s": wall_s,
         "loadavg_before": load_before,
