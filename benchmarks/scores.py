@@ -159,7 +159,7 @@ def run_ours(spec: dict) -> dict:
         def _on_step(self) -> bool:
             step = self.model.num_timesteps
             if step % every == 0 or step == 1:
-                self.curve.append({"step": step, **self.locals["losses"]})
+                self.curve.append({"step": step, **{k: float(v) for k, v in self.locals["losses"].items()}})
             return True
 
     t0 = time.perf_counter()
