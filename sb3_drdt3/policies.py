@@ -381,19 +381,10 @@ class SeqPolicy(BasePolicy):
         tensors = [th.as_tensor(x, device=self.device) for x in context[:4]]
         return self.unscale_actions(self.act(*tensors, th.as_tensor(mask, device=self.device), deterministic))
 
-    def forward(
-        self,
-        states: th.Tensor,
-        actions: th.Tensor,
-        returns_to_go: th.Tensor,
-        timesteps: th.Tensor,
-        mask: th.Tensor,
-        deterministic: bool = False,
-    ) -> th.Tensor:
-        """:meth:`act`. :meth:`predict` calls the policy itself, so ``model.policy.compile()``
-        (PyTorch's ``nn.Module.compile``) compiles the acting path: after a one-off compilation it
-        runs several times faster on CPU, where one env step is dominated by per-op overhead."""
-        return self.act(states, actions, returns_to_go, timesteps, mask, deterministic)
+    # predict() calls the policy itself (forward = act), so `model.policy.compile()` (PyTorch's
+    # nn.Module.compile) compiles the acting path: after a one-off compilation one env step runs
+    # about 2x faster on CPU, where it is dominated by per-op overhead.
+    forward = act
 
 
 MlpSeqPolicy = SeqPolicy

@@ -264,6 +264,10 @@ def test_replay_npz_and_errors(minari_tmp, tmp_path, make_d4rl_arrays):
         )
     with pytest.raises(DatasetError, match="observations have shape"):
         replay_buffer_to_minari(data, "test/nope-v0", "Hopper-v5")
+    with pytest.raises(DatasetError, match=r"Length mismatch between the arrays of the replay buffer: .*'rewards': 9"):
+        replay_buffer_to_minari({**data, "rewards": data["rewards"][:9]}, "test/nope-v0", "Pendulum-v1")
+    with pytest.raises(DatasetError, match=r"The replay buffer is empty \(0 steps\)"):
+        replay_buffer_to_minari({k: v[:0] for k, v in data.items()}, "test/nope-v0", "Pendulum-v1")
 
 
 # ---------------------------------------------------------------------------- concatenation

@@ -36,7 +36,7 @@ from sb3_drdt3.data._minari import (
     write_dataset,
 )
 from sb3_drdt3.data.buffer import _check_action_space, _same_structure
-from sb3_drdt3.data.errors import DatasetError
+from sb3_drdt3.data.errors import DatasetError, check_step_arrays
 from sb3_drdt3.data.spaces import flatten_space
 
 EnvLike = Union[str, gym.Env, EnvSpec]
@@ -311,10 +311,6 @@ def _concat(a: Any, b: Any) -> Any:
     return np.concatenate([a, b])
 
 
-def _n_rows(obs: Any) -> int:
-    return len(next(iter(obs.values()))) if isinstance(obs, Mapping) else len(obs)
-
-
 def replay_buffer_to_minari(
     replay_buffer: Any,
     dataset_id: str,
@@ -361,22 +357,11 @@ def replay_buffer_to_minari(
     obs, next_obs = data["observations"], data["next_observations"]
     actions, rewards = data["actions"], data["rewards"]
     terminals, timeouts = data["terminals"], data["timeouts"]
-    n = _n_rows(obs)
-    lengths = {
-        "observations": n,
-        "actions": len(actions),
-        "rewards": len(rewards),
-        "terminals": len(terminals),
-        "timeouts": len(timeouts),
-    }
-    if next_obs is not None:
-        lengths["next_observations"] = _n_rows(next_obs)
-    if len(set(lengths.values())) > 1:
-        raise DatasetError(
-            f"Length mismatch between the replay arrays: {lengths}. Each needs one row per step."
-        )
-    if n == 0:
-        raise DatasetError("The replay buffer is empty (0 steps): fill it before converting it.")
+    check_step_arrays(
+        {"observations": obs, "actions": actions, "rewards": rewards, "terminals": terminals,
+         "timeouts": timeouts, "next_observations": next_obs},
+        "the replay buffer", "fill it before converting it.",
+    )
     _check_obs_shape(obs, observation_space)
     if actions.shape[1:] != action_space.shape:
         raise DatasetError(

@@ -23,7 +23,7 @@ from gymnasium.envs.registration import EnvSpec
 
 from sb3_drdt3.data._minari import env_specs, load_minari, split_flat_episodes
 from sb3_drdt3.data.buffer import TrajectoryBuffer, _check_action_space
-from sb3_drdt3.data.errors import DatasetError
+from sb3_drdt3.data.errors import DatasetError, check_step_arrays
 from sb3_drdt3.data.spaces import _leaves, flat_dim, flatten_observation, flatten_space
 
 #: Keys a D4RL-style dict or file must hold.
@@ -286,27 +286,12 @@ def _from_flat_arrays(
     rewards = np.asarray(data["rewards"])
     terminals = np.asarray(data["terminals"])
     timeouts = np.asarray(data["timeouts"])
-    n = len(observations)
-    lengths = {
-        "observations": n,
-        "actions": len(actions),
-        "rewards": len(rewards),
-        "terminals": len(terminals),
-        "timeouts": len(timeouts),
-    }
-    if "next_observations" in data and data["next_observations"] is not None:
-        nxt = data["next_observations"]
-        lengths["next_observations"] = len(next(iter(nxt.values()))) if isinstance(nxt, Mapping) else len(nxt)
-    if len(set(lengths.values())) > 1:
-        raise DatasetError(
-            f"Length mismatch between the arrays of {'the dataset dict' if where is None else repr(where)}: "
-            f"{lengths}. Every array must have one row per step."
-        )
-    if n == 0:
-        raise DatasetError(
-            f"{'The dataset dict' if where is None else repr(where)} is empty (0 steps): there is nothing to "
-            "learn from. Collect data first, e.g. with sb3_drdt3.data.collect_dataset."
-        )
+    source = "the dataset dict" if where is None else repr(where)
+    n = check_step_arrays(
+        {"observations": observations, "actions": actions, "rewards": rewards, "terminals": terminals,
+         "timeouts": timeouts, "next_observations": data.get("next_observations")},
+        source, "there is nothing to learn from. Collect data first, e.g. with sb3_drdt3.data.collect_dataset.",
+    )
     for name, flags in (("terminals", terminals), ("timeouts", timeouts)):
         if flags.ndim != 1:
             raise DatasetError(f"{name} must be a 1-D (N,) array, got shape {flags.shape}.")
