@@ -71,6 +71,7 @@ VARIANTS = {
     "drdt3_clip1": ("DRDT3", {"max_grad_norm": 1.0}, {}),
 }
 OURS = tuple(VARIANTS)
+DIAGNOSTICS = ("dt3_l2", "dt_l1", "drdt3_gpt", "drdt3_clip1")
 PEERS = ("d3rlpy_dt", "d3rlpy_td3bc", "d3rlpy_iql")
 ALGOS = ("bc", *OURS, *PEERS)
 # D4RL's hopper constants (reference.md); the local datasets store the same ref_min/ref_max scores.
@@ -383,31 +384,37 @@ def write_table(runs: list[dict], md_path: Path) -> None:
             f"Budget: **{steps} gradient steps at batch {batch}** for every algorithm; seeds {seeds}; "
             f"{episodes} evaluation episodes on {ENV_ID} (same reset seeds for all); return-conditioned "
             f"methods start at target return {target:g}. D4RL normalisation 100 (R - {HOPPER_REF[0]}) / "
-            f"({HOPPER_REF[1]} - {HOPPER_REF[0]}). Cell: mean ± std of the normalised return "
-            + ("over episodes (one seed)" if len(seeds) == 1 else "over seeds (of per-seed means)")
-            + "; in brackets the mean raw return and the training wall time.",
-            "",
-            "| algorithm | " + " | ".join(datasets) + " |",
-            "|---|" + "---|" * len(datasets),
+            f"({HOPPER_REF[1]} - {HOPPER_REF[0]}). Cell: mean ± std of the normalised return over the "
+            f"episodes of one seed, or, where the cell says `n seeds`, over the seeds' means; in brackets the "
+            "mean raw return and the training wall time per run.",
         ]
         cell_means: dict[tuple[str, str], float] = {}
-        for algo in algos:
-            cells = []
-            for ds in datasets:
-                rs = [r for r in sel if r["algo"] == algo and r["dataset"] == ds]
-                if not rs:
-                    cells.append("—")
-                    continue
-                if len(rs) == 1:
-                    m, s = rs[0]["normalized_mean"], rs[0]["normalized_std"]
-                else:
-                    per_seed = [r["normalized_mean"] for r in rs]
-                    m, s = float(np.mean(per_seed)), float(np.std(per_seed))
-                raw = float(np.mean([r["mean_return"] for r in rs]))
-                train = float(np.mean([r["train_s"] for r in rs]))
-                cell_means[(algo, ds)] = m
-                cells.append(f"{m:.1f} ± {s:.1f} ({raw:.0f}; {train / 60:.1f} min)")
-            lines.append(f"| {LABELS[algo]} | " + " | ".join(cells) + " |")
+        main = [a for a in algos if a not in DIAGNOSTICS]
+        diag = [a for a in algos if a in DIAGNOSTICS]
+        for title, group in (("", main), ("Diagnostics: DT / DT3 / DRDT3 with one ingredient swapped (same budget):", diag)):
+            if not group:
+                continue
+            ds_here = [d for d in datasets if any(r["algo"] in group and r["dataset"] == d for r in sel)]
+            lines += ["", *([title, ""] if title else []),
+                      "| algorithm | " + " | ".join(ds_here) + " |", "|---|" + "---|" * len(ds_here)]
+            for algo in group:
+                cells = []
+                for ds in ds_here:
+                    rs = [r for r in sel if r["algo"] == algo and r["dataset"] == ds]
+                    if not rs:
+                        cells.append("—")
+                        continue
+                    if len(rs) == 1:
+                        m, s = rs[0]["normalized_mean"], rs[0]["normalized_std"]
+                    else:
+                        per_seed = [r["normalized_mean"] for r in rs]
+                        m, s = float(np.mean(per_seed)), float(np.std(per_seed))
+                    raw = float(np.mean([r["mean_return"] for r in rs]))
+                    train = float(np.mean([r["train_s"] for r in rs]))
+                    cell_means[(algo, ds)] = m
+                    n_seeds = f", {len(rs)} seeds" if len(rs) > 1 else ""
+                    cells.append(f"{m:.1f} ± {s:.1f} ({raw:.0f}; {train / 60:.1f} min{n_seeds})")
+                lines.append(f"| {LABELS[algo]} | " + " | ".join(cells) + " |")
         lines.append("")
         for ds in datasets:
             if ("drdt3", ds) in cell_means and ("dt", ds) in cell_means:
