@@ -93,6 +93,19 @@ LABELS = {
 }
 
 
+# The paper's normalised scores on D4RL's v2 hopper data (Tables 1 and 3 of DRDT3.tex; DT3 and DRDT3
+# are means ± std over three seeds at 100k steps x batch 2048, the others the papers they cite).
+PAPER = {
+    "bc": {"hopper-medium": "52.9", "hopper-medium-replay": "18.1", "hopper-medium-expert": "52.5"},
+    "dt": {"hopper-medium": "67.6", "hopper-medium-replay": "82.7", "hopper-medium-expert": "107.6"},
+    "dt3": {"hopper-medium": "73.0 ± 6.6", "hopper-medium-replay": "75.9 ± 4.4", "hopper-medium-expert": "109.9 ± 1.8"},
+    "drdt3": {"hopper-medium": "92.7 ± 8.8", "hopper-medium-replay": "92.7 ± 2.1", "hopper-medium-expert": "112.5 ± 1.5"},
+    "d3rlpy_dt": {"hopper-medium": "67.6", "hopper-medium-replay": "82.7", "hopper-medium-expert": "107.6"},
+    "d3rlpy_td3bc": {"hopper-medium": "59.3", "hopper-medium-replay": "60.9", "hopper-medium-expert": "98.0"},
+    "d3rlpy_iql": {"hopper-medium": "66.3", "hopper-medium-replay": "94.7", "hopper-medium-expert": "91.5"},
+}
+
+
 def normalise(returns) -> np.ndarray:
     low, high = HOPPER_REF
     return 100.0 * (np.asarray(returns, dtype=np.float64) - low) / (high - low)
@@ -415,6 +428,17 @@ def write_table(runs: list[dict], md_path: Path) -> None:
                     n_seeds = f", {len(rs)} seeds" if len(rs) > 1 else ""
                     cells.append(f"{m:.1f} ± {s:.1f} ({raw:.0f}; {train / 60:.1f} min{n_seeds})")
                 lines.append(f"| {LABELS[algo]} | " + " | ".join(cells) + " |")
+        side = [a for a in main if a in PAPER]
+        if side:
+            lines += ["", "Side by side with the paper (its Tables 1 and 3: D4RL v2 data, 100k steps at batch 2048, "
+                      "3 seeds for DT3/DRDT3; for d3rlpy's runs the paper's number for the same method). "
+                      "Ours: the mean above, at this budget, on the local D4RL-recipe datasets (not D4RL's files).", "",
+                      "| algorithm | " + " | ".join(f"{ds}: ours | paper" for ds in datasets) + " |",
+                      "|---|" + "---|---|" * len(datasets)]
+            for algo in side:
+                cells = [f"{cell_means[(algo, ds)]:.1f}" if (algo, ds) in cell_means else "—" for ds in datasets]
+                lines.append(f"| {LABELS[algo]} | " + " | ".join(
+                    f"{c} | {PAPER[algo].get(ds, '—')}" for c, ds in zip(cells, datasets)) + " |")
         lines.append("")
         for ds in datasets:
             if ("drdt3", ds) in cell_means and ("dt", ds) in cell_means:
