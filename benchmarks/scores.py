@@ -12,8 +12,9 @@ Algorithms (``--algos``):
   "w/o adaLN" noise-approximator ablation: the coarse action is concatenated to the noisy action);
 - ``dt``, ``dt3``, ``drdt3``: sb3_drdt3's presets (embed 128, 1 layer, 1 head, K=6, dropout 0.1,
   AdamW lr ``--learning-rate``, linear warm-up ``--warmup-steps``, return scale 1000);
-- ``dt3_l2``, ``dt_l1``, ``drdt3_gpt``, ``drdt3_clip1`` (diagnostics): one ingredient swapped between
-  DT and DT3/DRDT3 (the action loss, the sequence block, the grad-norm clip); see ``VARIANTS``;
+- ``dt3_l2``, ``dt_l1``, ``drdt3_gpt``, ``drdt3_clip1``, ``drdt3_zeta1`` (diagnostics): one ingredient
+  swapped between DT and DT3/DRDT3 (the action loss, the sequence block, the grad-norm clip, the
+  DT3-loss weight); see ``VARIANTS``;
 - ``bc``: behaviour cloning written here: MLP 11-256-256-3 (ReLU, tanh output), states normalised
   with the dataset's mean/std, MSE on actions, Adam at ``--learning-rate``, uniform transitions;
 - ``d3rlpy_dt``, ``d3rlpy_td3bc``, ``d3rlpy_iql``: d3rlpy 2.8.1 run from its own venv
@@ -69,9 +70,10 @@ VARIANTS = {
     "dt_l1": ("DT", {"dt3_loss": "l1"}, {}),
     "drdt3_gpt": ("DRDT3", {}, {"sequence_model": "gpt"}),
     "drdt3_clip1": ("DRDT3", {"max_grad_norm": 1.0}, {}),
+    "drdt3_zeta1": ("DRDT3", {"dt3_loss_coef": 1.0}, {}),
 }
 OURS = tuple(VARIANTS)
-DIAGNOSTICS = ("dt3_l2", "dt_l1", "drdt3_gpt", "drdt3_clip1")
+DIAGNOSTICS = ("dt3_l2", "dt_l1", "drdt3_gpt", "drdt3_clip1", "drdt3_zeta1")
 PEERS = ("d3rlpy_dt", "d3rlpy_td3bc", "d3rlpy_iql")
 ALGOS = ("bc", *OURS, *PEERS)
 # D4RL's hopper constants (reference.md); the local datasets store the same ref_min/ref_max scores.
@@ -87,6 +89,7 @@ LABELS = {
     "dt_l1": "DT with DT3's L1 loss (diagnostic)",
     "drdt3_gpt": "DRDT3 with GPT-2 blocks (diagnostic)",
     "drdt3_clip1": "DRDT3, grad clip 1.0 instead of 0.25 (diagnostic)",
+    "drdt3_zeta1": "DRDT3, DT3-loss weight zeta 1.0 instead of 0.2 (diagnostic)",
     "d3rlpy_dt": "DT (d3rlpy 2.8.1)",
     "d3rlpy_td3bc": "TD3+BC (d3rlpy 2.8.1)",
     "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
