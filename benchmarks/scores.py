@@ -448,17 +448,23 @@ def write_table(runs: list[dict], md_path: Path) -> None:
                 d, t = cell_means[("drdt3", ds)], cell_means[("dt", ds)]
                 verdict = "beats" if d > t else "does NOT beat"
                 lines.append(f"- {ds}: DRDT3 {verdict} DT ({d:.1f} vs {t:.1f}).")
-        coarse = [r for r in sel if r["algo"].startswith("drdt3") and "coarse_only_normalized_mean" in r]
-        if coarse:
-            lines += ["", "DRDT3 diagnostics (same trained model; action MSE in [-1, 1] units on 4096 dataset windows):", "",
-                      "| variant | dataset | seed | refined (normal use) | coarse only (refiner bypassed) | coarse MSE | refined MSE | mean abs(refined - coarse) |",
+        ours = sorted((r for r in sel if r["algo"] in OURS and "diagnostics" in r),
+                      key=lambda r: (list(DATASETS).index(r["dataset"]), list(OURS).index(r["algo"]), r["seed"]))
+        if ours:
+            lines += ["", "Action error of every sb3_drdt3 run on 4096 dataset windows (MSE against the dataset's "
+                      "actions, in [-1, 1] units; coarse = the sequence model's head, refined = after the "
+                      "diffusion refiner, deterministic), next to its score and, for refiner runs, the score of the "
+                      "same trained model acting with its coarse actions (refiner bypassed):", "",
+                      "| algorithm | dataset | seed | score | coarse only | coarse MSE | refined MSE | mean abs(refined - coarse) |",
                       "|---|---|---|---|---|---|---|---|"]
-            for r in coarse:
-                dg = r.get("diagnostics", {})
+            for r in ours:
+                dg = r["diagnostics"]
+                refined = "refined_mse" in dg
                 lines.append(
-                    f"| {r['algo']} | {r['dataset']} | {r['seed']} | {r['normalized_mean']:.1f} | {r['coarse_only_normalized_mean']:.1f} | "
-                    f"{dg.get('coarse_mse', float('nan')):.4f} | {dg.get('refined_mse', float('nan')):.4f} | "
-                    f"{dg.get('refined_minus_coarse_abs', float('nan')):.4f} |"
+                    f"| {LABELS[r['algo']]} | {r['dataset']} | {r['seed']} | {r['normalized_mean']:.1f} | "
+                    + (f"{r['coarse_only_normalized_mean']:.1f}" if "coarse_only_normalized_mean" in r else "—")
+                    + f" | {dg['coarse_mse']:.4f} | " + (f"{dg['refined_mse']:.4f}" if refined else "—") + " | "
+                    + (f"{dg['refined_minus_coarse_abs']:.4f}" if refined else "—") + " |"
                 )
         lines.append("")
     failed = [r for r in runs if "error" in r]
