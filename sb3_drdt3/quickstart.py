@@ -115,6 +115,7 @@ def run_quickstart(
     """
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.utils import LinearSchedule
 
     from sb3_drdt3 import DRDT3, DT
     from sb3_drdt3.data import load_trajectories
@@ -128,7 +129,10 @@ def run_quickstart(
         build_quickstart_dataset(seed=seed)
         dataset, env_id = QUICKSTART_DATASET, env_id or QUICKSTART_ENV
         # A small model suffices here and fits the CPU budget; the paper's sizes are the defaults.
-        kwargs = dict(batch_size=256, warmup_steps=100, learning_rate=1e-3, return_scale=100.0)
+        # The learning rate decays linearly from 1e-3 to 1e-4: at a constant 1e-3 both models reach
+        # 1000 within 600 steps and then oscillate (a late drop can land on the final evaluation).
+        kwargs = dict(batch_size=256, warmup_steps=100, learning_rate=LinearSchedule(1e-3, 1e-4, 1.0),
+                      return_scale=100.0)
         policy_kwargs = dict(embed_dim=64, n_heads=1)
     else:
         _ensure_minari_dataset(dataset)
