@@ -381,10 +381,11 @@ class SeqPolicy(BasePolicy):
         tensors = [th.as_tensor(x, device=self.device) for x in context[:4]]
         return self.unscale_actions(self.act(*tensors, th.as_tensor(mask, device=self.device), deterministic))
 
-    # predict() calls the policy itself (forward = act), so `model.policy.compile()` (PyTorch's
-    # nn.Module.compile) compiles the acting path: after a one-off compilation one env step runs
-    # about 2x faster on CPU, where it is dominated by per-op overhead.
-    forward = act
+    def forward(self, *args: Any, **kwargs: Any) -> th.Tensor:
+        """:meth:`act` (same arguments). :meth:`predict` calls the policy itself, so
+        ``model.policy.compile()`` (PyTorch's ``nn.Module.compile``) compiles the acting path: after a
+        one-off compilation one env step runs about 2x faster on CPU, where per-op overhead dominates."""
+        return self.act(*args, **kwargs)
 
 
 MlpSeqPolicy = SeqPolicy

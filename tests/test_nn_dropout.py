@@ -45,5 +45,6 @@ def test_eval_mode_and_zero_p_are_the_identity():
     x = torch.randn(5, 7)
     assert Dropout(0.5).eval()(x) is x
     assert Dropout(0.0).train()(x) is x
-    with pytest.raises(ValueError, match="dropout probability"):
-        Dropout(1.0)
+    for p in (1.0, 0.999995, -0.1):  # 0.999995 would round to dropping everything
+        with pytest.raises(ValueError, match="dropout probability"):
+            Dropout(p)

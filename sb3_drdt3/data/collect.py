@@ -357,11 +357,10 @@ def replay_buffer_to_minari(
     obs, next_obs = data["observations"], data["next_observations"]
     actions, rewards = data["actions"], data["rewards"]
     terminals, timeouts = data["terminals"], data["timeouts"]
-    check_step_arrays(
-        {"observations": obs, "actions": actions, "rewards": rewards, "terminals": terminals,
-         "timeouts": timeouts, "next_observations": next_obs},
-        "the replay buffer", "fill it before converting it.",
-    )
+    arrays = {"observations": obs, "actions": actions, "rewards": rewards, "terminals": terminals, "timeouts": timeouts}
+    if next_obs is not None:
+        arrays["next_observations"] = next_obs
+    check_step_arrays(arrays, "the replay buffer", "fill it before converting it.")
     _check_obs_shape(obs, observation_space)
     if actions.shape[1:] != action_space.shape:
         raise DatasetError(

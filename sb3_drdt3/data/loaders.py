@@ -287,10 +287,12 @@ def _from_flat_arrays(
     terminals = np.asarray(data["terminals"])
     timeouts = np.asarray(data["timeouts"])
     source = "the dataset dict" if where is None else repr(where)
+    arrays = {"observations": observations, "actions": actions, "rewards": rewards, "terminals": terminals,
+              "timeouts": timeouts}
+    if data.get("next_observations") is not None:
+        arrays["next_observations"] = data["next_observations"]
     n = check_step_arrays(
-        {"observations": observations, "actions": actions, "rewards": rewards, "terminals": terminals,
-         "timeouts": timeouts, "next_observations": data.get("next_observations")},
-        source, "there is nothing to learn from. Collect data first, e.g. with sb3_drdt3.data.collect_dataset.",
+        arrays, source, "there is nothing to learn from. Collect data first, e.g. with sb3_drdt3.data.collect_dataset."
     )
     for name, flags in (("terminals", terminals), ("timeouts", timeouts)):
         if flags.ndim != 1:

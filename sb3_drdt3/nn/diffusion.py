@@ -342,6 +342,7 @@ class DiffusionRefiner(nn.Module):
             self.register_buffer(name, value.float())
         self.register_buffer("steps", torch.arange(1, n_steps + 1), persistent=False)
         # The reverse chain's per-step constants as Python floats: a scalar op instead of an index op.
+        # (They follow from the constructor's arguments, as the buffers above do.)
         self._reverse_coefs = [
             tuple(float(buffers[name][idx]) for name in (
                 "sqrt_recip_alphas_cumprod", "sqrt_recipm1_alphas_cumprod",

@@ -3,8 +3,8 @@
 On CPU, ``torch.nn.Dropout`` draws one Bernoulli sample per element, and that draw is the single
 most expensive op of a DRDT3 training step at batch 256 (about 10 ms for a (256, 18, 128)
 activation: 20 % of the step, more than all Linear layers' forward). :class:`Dropout` draws 64
-random bits per four elements instead and keeps element ``j`` when its 16-bit integer is at
-least ``round(p * 2**16)`` below the minimum; the mask costs about 4x less. The drop probability is
+random bits per four elements instead and drops element ``j`` when its signed 16-bit integer is
+one of the ``round(p * 2**16)`` smallest values; the mask costs about 4x less. The drop probability is
 therefore ``p`` rounded to a multiple of ``2**-16`` (0.1 -> 0.100006). Kept elements are scaled by
 ``1 / (1 - p)`` as in ``torch.nn.Dropout``, and the masks come from torch's default generator, so
 ``torch.manual_seed`` makes them reproducible. On other devices it is ``torch.nn.functional.dropout``.
@@ -32,8 +32,8 @@ class Dropout(nn.Module):
 
     def __init__(self, p: float = 0.1) -> None:
         super().__init__()
-        if not 0.0 <= p < 1.0:
-            raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+        if not 0.0 <= p < 1.0 or round(p * _LEVELS) >= _LEVELS:
+            raise ValueError(f"dropout probability must be in [0, 1 - 2**-17), got {p}")
         self.p = p
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -41,8 +41,8 @@ class Dropout(nn.Module):
             return x
         if x.device.type != "cpu":
             return F.dropout(x, self.p, training=True)
-        keep = round(self.p * _LEVELS) / _LEVELS
-        return x * dropout_mask(x.shape, self.p, x.device) * (1.0 / (1.0 - keep))
+        p_drop = round(self.p * _LEVELS) / _LEVELS  # the probability the mask really has
+        return x * dropout_mask(x.shape, self.p, x.device) * (1.0 / (1.0 - p_drop))
 
     def extra_repr(self) -> str:
         return f"p={self.p}"

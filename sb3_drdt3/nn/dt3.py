@@ -132,7 +132,7 @@ class DT3(nn.Module):
         h = self.embed(states, actions, returns_to_go, timesteps, mask)
         for block in self.blocks:
             h = block(h, token_mask)
-        h_state = h.view(B, K, 3, self.embed_dim)[:, -1 if last_only else slice(None), 1]  # state tokens
+        h_state = h.reshape(B, K, 3, self.embed_dim)[:, -1 if last_only else slice(None), 1]  # state tokens
         return torch.tanh(self.action_head(self.ln_f(h_state)))
 
     def num_parameters(self, trainable_only: bool = True) -> int:
