@@ -359,13 +359,12 @@ class SeqPolicy(BasePolicy):
         mask = np.arange(k)[None, :] >= (k - context.lengths)[:, None]
         device = self.device  # (a property that walks the parameters: read it once)
         with th.inference_mode():
-            # Through __call__ (forward = act), so that `policy.compile()` speeds up acting.
+            # Through __call__ (forward calls act), so that `policy.compile()` speeds up acting.
             scaled = self(*(th.as_tensor(x, device=device) for x in (*context[:4], mask)), deterministic=deterministic)
         scaled_np = scaled.cpu().numpy()
         context.actions[:, -1] = scaled_np
-        low, high = self.action_space.low, self.action_space.high
-        actions = (low + 0.5 * (scaled_np.reshape(-1, *low.shape) + 1.0) * (high - low)).astype(self.action_space.dtype)
-        actions = np.clip(actions, low, high)
+        actions = self.unscale_action(scaled_np.reshape((-1, *self.action_space.shape)))  # SB3's, in numpy
+        actions = np.clip(actions, self.action_space.low, self.action_space.high)
         if not vectorized:
             actions = actions.squeeze(axis=0)
         return actions, context

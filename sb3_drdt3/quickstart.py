@@ -95,11 +95,6 @@ def _ensure_minari_dataset(dataset_id: str) -> None:
     minari.load_dataset(dataset_id, download=True)
 
 
-def quickstart_learning_rate(progress_remaining: float) -> float:
-    """The quickstart's learning rate: linear from 1e-3 (start, progress 1) to 1e-4 (end, progress 0)."""
-    return 1e-3 + (1 - progress_remaining) * (1e-4 - 1e-3)
-
-
 def run_quickstart(
     dataset: str | None = None,
     env_id: str | None = None,
@@ -120,6 +115,7 @@ def run_quickstart(
     """
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.utils import LinearSchedule
 
     from sb3_drdt3 import DRDT3, DT
     from sb3_drdt3.data import load_trajectories
@@ -135,7 +131,7 @@ def run_quickstart(
         # A small model suffices here and fits the CPU budget; the paper's sizes are the defaults.
         # The learning rate decays linearly from 1e-3 to 1e-4: at a constant 1e-3 both models reach
         # 1000 within 600 steps and then oscillate (a late drop can land on the final evaluation).
-        kwargs = dict(batch_size=256, warmup_steps=100, learning_rate=quickstart_learning_rate,
+        kwargs = dict(batch_size=256, warmup_steps=100, learning_rate=LinearSchedule(1e-3, 1e-4, 1.0),
                       return_scale=100.0)
         policy_kwargs = dict(embed_dim=64, n_heads=1)
     else:

@@ -387,9 +387,8 @@ class DiffusionRefiner(nn.Module):
         # (N, B, H) -> N tensors (B, H), one per step.
         c_all = self.model.cond_embed.all_steps(self.steps, coarse)
         c_per_step = c_all.unbind(0)
-        # mods_per_step[idx][layer]: that layer's modulation tuple at step idx (none without adaLN)
+        # per_layer[layer][part][idx]: a layer's (shift, 1 + scale[, gate]) at step idx (empty without adaLN)
         per_layer = [[t.unbind(0) for t in mod] for mod in self.model.modulations(c_all)]
-        mods_per_step = [[tuple(t[idx] for t in mod) for mod in per_layer] or None for idx in range(N)]
         if deterministic:
             a = torch.zeros_like(coarse)
         else:
@@ -398,7 +397,8 @@ class DiffusionRefiner(nn.Module):
             a = z[0]
         for idx in reversed(range(N)):
             recip, recipm1, coef1, coef2, std = self._reverse_coefs[idx]
-            eps = self.model.denoise(a, c_per_step[idx], mods_per_step[idx])
+            mods = [tuple(part[idx] for part in mod) for mod in per_layer] or None
+            eps = self.model.denoise(a, c_per_step[idx], mods)
             a0 = torch.add(a, eps, alpha=-recipm1 / recip).mul_(recip)  # sqrt(1/abar) a - sqrt(1/abar - 1) eps
             if self.clip_denoised:
                 a0 = a0.clamp_(-1.0, 1.0)
