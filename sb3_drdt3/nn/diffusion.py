@@ -375,14 +375,25 @@ class DiffusionRefiner(nn.Module):
         return F.mse_loss(self.model(self.q_sample(actions, i, noise), i, coarse), noise)
 
     def sample(
-        self, coarse: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None
+        self,
+        coarse: torch.Tensor,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Reverse chain a^N -> a^0 conditioned on ``coarse`` (B,A); returns a^0 (B,A) in [-1, 1].
 
         ``deterministic=True`` follows the chain's mean path: a^N = 0 and no noise at any step, so
         the output is a fixed function of ``coarse`` (reproducible, independent of the batch).
+        ``noise`` (N,B,A): the standard-normal draws of a stochastic chain, given instead of drawn
+        (``noise[0]`` starts the chain, ``noise[idx]`` is added after reverse step idx; all zeros
+        gives the deterministic mean path). It makes the sampler a pure function (ONNX export).
         """
         N = self.n_steps
+        if noise is not None and (deterministic or generator is not None):
+            raise ValueError("noise= replaces the random draws: pass it with deterministic=False and no generator.")
+        if noise is not None and tuple(noise.shape) != (N, *coarse.shape):
+            raise ValueError(f"noise must have shape (N, B, A) = {(N, *coarse.shape)}, got {tuple(noise.shape)}.")
         # The condition of every step, and its adaLN modulations, in one batched call each:
         # (N, B, H) -> N tensors (B, H), one per step.
         c_all = self.model.cond_embed.all_steps(self.steps, coarse)
@@ -393,7 +404,9 @@ class DiffusionRefiner(nn.Module):
             a = torch.zeros_like(coarse)
         else:
             # z[0] starts the chain; z[idx] (idx = 1..N-1) is added after reverse step idx.
-            z = torch.randn((N, *coarse.shape), generator=generator, device=coarse.device, dtype=coarse.dtype)
+            if noise is None:
+                noise = torch.randn((N, *coarse.shape), generator=generator, device=coarse.device, dtype=coarse.dtype)
+            z = noise
             a = z[0]
         for idx in reversed(range(N)):
             recip, recipm1, coef1, coef2, std = self._reverse_coefs[idx]
