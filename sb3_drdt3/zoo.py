@@ -14,36 +14,62 @@ Optuna samplers / converters to ``rl_zoo3.hyperparams_opt``, and the entry point
   gradient steps; ``n_envs`` is forced to 1 (no env is stepped for training); VecNormalize and frame
   stacking are refused (the policy normalises with the dataset's statistics and reads the rewards
   that :class:`~sb3_drdt3.wrappers.VecRewardFeedback` attaches, which must be the outermost
-  wrapper); the YAML may hold ``eval_env_kwargs`` (the dataset's evaluation env spec) and
-  ``search_space`` (narrows the ``-optimize`` search); ``--trial-id`` also accepts trial 0 and
-  merges the trial's ``policy_kwargs`` into the YAML's instead of replacing them.
+  wrapper); the YAML may hold ``eval_env_kwargs`` (the dataset's evaluation env spec),
+  ``search_space`` (narrows the ``-optimize`` search), ``env_from_dataset`` and ``eval_maze`` (see
+  below); ``--trial-id`` also accepts trial 0 and merges the trial's ``policy_kwargs`` into the
+  YAML's instead of replacing them.
 * ``enjoy`` wraps the env it creates with ``VecRewardFeedback`` (outermost), since rl-zoo's loop
   steps its own env and calls ``model.predict`` on the observations, which need the rewards; it
-  replays on the YAML's ``eval_env_kwargs`` (with ``--env-kwargs`` on top) when there are some.
+  replays on the ``eval_env_kwargs`` the run's ``config.yml`` recorded (with ``--env-kwargs`` on
+  top) when there are some.
 
 The YAML keys are rl-zoo's (``n_timesteps``, ``policy``, ``policy_kwargs``, ``env_kwargs``,
 ``vec_env_wrapper``, ``callback``...); every other key is a constructor argument of
-:class:`~sb3_drdt3.DRDT3` (``dataset``, ``target_return``, ``return_scale``...).
+:class:`~sb3_drdt3.DRDT3` (``dataset``, ``target_return``, ``return_scale``...), except these
+zoo keys:
+
+* ``env_from_dataset: true``: the training env is the one the dataset's ``env_spec`` names (its
+  kwargs and ``max_episode_steps``), read from the metadata of the local Minari dataset (see
+  :func:`read_dataset_spec`); the YAML's ``env_kwargs`` / ``eval_env_kwargs`` are then only the
+  fallback, used with a printed note when the dataset is not in the local store or stores no spec.
+  ``--env-kwargs`` goes on top. The dataset's reference scores are printed (they normalise scores
+  through the model, see :mod:`sb3_drdt3.evaluation`); a dataset without them gets a note.
+* ``eval_maze: data | eval_spec``: which env the evaluation envs (EvalCallback, enjoy) use.
+  ``data``: the env the data was collected in (for AntMaze, the data's maze layout: the one D4RL's
+  and CORL's published numbers evaluate on); ``eval_spec`` (the default): the dataset's
+  ``eval_env_spec`` (Minari's, for umaze D4RL's rotated "eval" maze), else the YAML's
+  ``eval_env_kwargs``. ``--eval-env-kwargs`` overrides both.
+
+The choice made is recorded in the run's ``config.yml``: ``env_kwargs`` and ``eval_env_kwargs`` as
+used, ``eval_maze``, and ``dataset_envs`` (where each env came from and the reference scores); see
+:func:`resolve_envs`.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import inspect
+import os
 import sys
 import warnings
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from pprint import pprint
 from typing import Any
 
 import gymnasium as gym
+import minari
 import optuna
 import yaml
+from gymnasium.envs.registration import EnvSpec
 from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped
 
+from sb3_drdt3.data import TrajectoryBuffer
+from sb3_drdt3.data._minari import dataset_exists, env_specs, load_minari
 from sb3_drdt3.drdt3 import DRDT3, DT, DT3
 from sb3_drdt3.wrappers import VecRewardFeedback
 
@@ -62,11 +88,17 @@ except ImportError as error:  # pragma: no cover - depends on the installation
 __all__ = [
     "OFFLINE_ALGOS",
     "DEFAULT_SEARCH_SPACE",
+    "EVAL_MAZE_CHOICES",
+    "DatasetSpec",
     "OfflineExperimentManager",
+    "ResolvedEnvs",
     "convert_drdt3_params",
     "enjoy",
+    "env_kwargs_of_spec",
+    "read_dataset_spec",
     "register",
     "register_envs",
+    "resolve_envs",
     "sample_drdt3_params",
     "sample_dt3_params",
     "train",
@@ -201,6 +233,233 @@ def _merge_policy_kwargs(base: Any, update: dict[str, Any]) -> dict[str, Any]:
     return {**(base or {}), **update}
 
 
+# ---------------------------------------------------------------------- the dataset's env spec
+#: Values of the YAML key ``eval_maze``: evaluate on the env the data was collected in (``data``)
+#: or on the dataset's ``eval_env_spec`` (``eval_spec``, the default).
+EVAL_MAZE_CHOICES: tuple[str, ...] = ("data", "eval_spec")
+# Zoo keys read by resolve_envs, removed before the constructor sees the hyperparameters.
+_ENV_KEYS = ("env_from_dataset", "eval_maze", "dataset_envs")
+
+
+def _note(text: str) -> None:
+    print(f"[sb3_drdt3.zoo] {text}", flush=True)
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What a dataset's metadata says about its envs and scores (no episode is read).
+
+    :param dataset_id: the dataset's id (or path)
+    :param found: whether the dataset exists locally (False: every other field is None)
+    :param env_spec: spec of the env the data was collected with (None: not stored)
+    :param eval_env_spec: the dataset's evaluation env spec (None: not stored separately)
+    :param ref_min_score: reference (random policy) return of the metadata, None when absent
+    :param ref_max_score: reference (expert) return of the metadata, None when absent
+    """
+
+    dataset_id: str
+    found: bool
+    env_spec: EnvSpec | None = None
+    eval_env_spec: EnvSpec | None = None
+    ref_min_score: float | None = None
+    ref_max_score: float | None = None
+
+
+def read_dataset_spec(dataset: Any) -> DatasetSpec | None:
+    """The env specs and reference scores a dataset stores, read from its metadata only.
+
+    :param dataset: a Minari id of the local store (``$MINARI_DATASETS_PATH``), the directory of a
+        Minari dataset, a :class:`minari.MinariDataset` or a :class:`~sb3_drdt3.data.TrajectoryBuffer`
+    :return: the :class:`DatasetSpec` (``found=False`` for an id missing from the local store), or
+        None for sources that carry no metadata (D4RL-style files and dicts, episode lists)
+    """
+
+    def from_minari(data: minari.MinariDataset, name: str) -> DatasetSpec:
+        env_spec, eval_env_spec = env_specs(data)
+        metadata = data.storage.metadata
+        low, high = metadata.get("ref_min_score"), metadata.get("ref_max_score")
+        return DatasetSpec(
+            name, True, env_spec, eval_env_spec,
+            None if low is None else float(low), None if high is None else float(high),
+        )
+
+    if isinstance(dataset, TrajectoryBuffer):
+        return DatasetSpec(
+            str(dataset.dataset_id), True, dataset.env_spec, dataset.eval_env_spec,
+            dataset.ref_min_score, dataset.ref_max_score,
+        )
+    if isinstance(dataset, minari.MinariDataset):
+        return from_minari(dataset, str(dataset.id))
+    if not isinstance(dataset, (str, os.PathLike)):
+        return None
+    path = Path(dataset)
+    if path.is_dir():
+        data_path = path / "data" if (path / "data" / "metadata.json").is_file() else path
+        if not (data_path / "metadata.json").is_file():
+            return None
+        return from_minari(minari.MinariDataset(data_path), str(dataset))
+    if path.is_file():
+        return None  # a D4RL-style .hdf5/.npz file: no env spec
+    if not dataset_exists(str(dataset)):
+        return DatasetSpec(str(dataset), False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Minari's version-compatibility warnings
+        return from_minari(load_minari(str(dataset)), str(dataset))
+
+
+def env_kwargs_of_spec(spec: EnvSpec) -> dict[str, Any]:
+    """``gym.make`` kwargs that rebuild ``spec`` on its id: its kwargs plus ``max_episode_steps``."""
+    kwargs = copy.deepcopy(dict(spec.kwargs))
+    if spec.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = int(spec.max_episode_steps)
+    return kwargs
+
+
+@dataclass
+class ResolvedEnvs:
+    """The training and evaluation env kwargs of a YAML entry, and where they came from.
+
+    :param env_kwargs: ``gym.make`` kwargs of the training env
+    :param eval_env_kwargs: ``gym.make`` kwargs of the evaluation envs
+    :param eval_maze: ``data`` or ``eval_spec`` (see :data:`EVAL_MAZE_CHOICES`)
+    :param env_source: where ``env_kwargs`` came from
+    :param eval_source: where ``eval_env_kwargs`` came from
+    :param ref_min_score: the dataset's reference scores (None: unknown or absent)
+    :param ref_max_score: see ``ref_min_score``
+    :param notes: what was read or fallen back on, to print
+    """
+
+    env_kwargs: dict[str, Any]
+    eval_env_kwargs: dict[str, Any]
+    eval_maze: str
+    env_source: str
+    eval_source: str
+    ref_min_score: float | None = None
+    ref_max_score: float | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def record(self) -> dict[str, Any]:
+        """The entries a run's ``config.yml`` gets: the kwargs used, ``eval_maze``, ``dataset_envs``."""
+        scores = None if self.ref_min_score is None else [self.ref_min_score, self.ref_max_score]
+        return {
+            "env_kwargs": copy.deepcopy(self.env_kwargs),
+            "eval_env_kwargs": copy.deepcopy(self.eval_env_kwargs),
+            "eval_maze": self.eval_maze,
+            "dataset_envs": {"env": self.env_source, "eval_env": self.eval_source, "reference_scores": scores},
+        }
+
+
+def _differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
+    return sorted(key for key in set(a) | set(b) if a.get(key) != b.get(key))
+
+
+def resolve_envs(
+    hyperparams: Mapping[str, Any], env_id: str, cli_env_kwargs: Mapping[str, Any] | None = None
+) -> ResolvedEnvs:
+    """The env kwargs a YAML entry trains and evaluates with (the zoo keys in the module docstring).
+
+    Without ``env_from_dataset`` and ``eval_maze`` this is rl-zoo's rule plus the YAML's
+    ``eval_env_kwargs``: training on ``env_kwargs``, evaluation on ``eval_env_kwargs`` (else on
+    ``env_kwargs``), ``--env-kwargs`` on top.
+
+    :param hyperparams: the YAML entry (``dataset``, ``env_kwargs``, ``eval_env_kwargs``,
+        ``env_from_dataset``, ``eval_maze``)
+    :param env_id: the env id being trained (the YAML key)
+    :param cli_env_kwargs: ``--env-kwargs``, applied on top of both
+    :raises ValueError: for an unknown ``eval_maze``, or ``eval_maze: eval_spec`` when neither the
+        dataset nor the YAML gives an evaluation env
+    """
+    from_dataset = bool(hyperparams.get("env_from_dataset", False))
+    eval_maze = hyperparams.get("eval_maze")
+    if eval_maze is not None and eval_maze not in EVAL_MAZE_CHOICES:
+        raise ValueError(f"eval_maze must be one of {list(EVAL_MAZE_CHOICES)}, got {eval_maze!r}.")
+    yaml_env = hyperparams.get("env_kwargs")
+    yaml_eval = hyperparams.get("eval_env_kwargs")
+    cli = dict(cli_env_kwargs or {})
+    notes: list[str] = []
+    spec = read_dataset_spec(hyperparams.get("dataset")) if from_dataset else None
+    name = repr(spec.dataset_id) if spec is not None else repr(hyperparams.get("dataset"))
+
+    def check_id(found: EnvSpec, what: str) -> None:
+        if found.id != env_id:
+            notes.append(
+                f"The dataset {name}'s {what} is {found.id!r}, but the env trained is {env_id!r}: its kwargs "
+                f"are applied to {env_id!r}. Train with --env {found.id} to use the dataset's env."
+            )
+
+    # ------------------------------------------------------------ training env
+    if spec is not None and spec.env_spec is not None:
+        check_id(spec.env_spec, "env_spec")
+        data_kwargs = env_kwargs_of_spec(spec.env_spec)
+        env_source = f"dataset {spec.dataset_id} env_spec"
+        steps = data_kwargs.get("max_episode_steps")
+        notes.append(f"Training env from the dataset {name}'s env_spec: {spec.env_spec.id}, max_episode_steps={steps}.")
+        differing = _differences({k: v for k, v in (yaml_env or {}).items() if k in data_kwargs}, data_kwargs)
+        if differing:
+            notes.append(
+                f"The YAML's fallback env_kwargs differ from the dataset's env_spec in {differing}: the "
+                "dataset's are used."
+            )
+    else:
+        data_kwargs = dict(yaml_env or {})
+        env_source = "YAML env_kwargs"
+        if from_dataset:
+            why = (
+                "is not in the local Minari store"
+                if spec is not None and not spec.found
+                else "stores no env_spec"
+            )
+            notes.append(
+                f"env_from_dataset: the dataset {name} {why}, so the training env uses the YAML's env_kwargs "
+                f"{data_kwargs} (check them against minari.load_dataset(id).spec.env_spec once it is local)."
+            )
+    env_kwargs = {**data_kwargs, **cli}
+
+    # ------------------------------------------------------------ evaluation env
+    maze = eval_maze or "eval_spec"
+    if maze == "data":
+        eval_kwargs = dict(env_kwargs)
+        eval_source = f"{env_source} (eval_maze: data, the env the data was collected in)"
+    elif spec is not None and spec.eval_env_spec is not None:
+        check_id(spec.eval_env_spec, "eval_env_spec")
+        eval_kwargs = {**env_kwargs_of_spec(spec.eval_env_spec), **cli}
+        eval_source = f"dataset {spec.dataset_id} eval_env_spec"
+    elif yaml_eval is not None:
+        eval_kwargs = {**yaml_eval, **cli}
+        eval_source = "YAML eval_env_kwargs"
+        if from_dataset:
+            notes.append(
+                f"env_from_dataset: the dataset {name} gives no eval_env_spec here, so the evaluation envs use the "
+                f"YAML's eval_env_kwargs {dict(yaml_eval)}."
+            )
+    elif eval_maze == "eval_spec" and not (spec is not None and spec.env_spec is not None):
+        raise ValueError(
+            f"eval_maze: eval_spec, but the dataset {name} gives no eval_env_spec (it is not local or stores "
+            "none) and the YAML entry has no eval_env_kwargs. Add eval_env_kwargs (the dataset's "
+            "eval_env_spec kwargs) or use eval_maze: data."
+        )
+    else:  # Minari stores no eval_env_spec when the evaluation env is the collection env
+        eval_kwargs = dict(env_kwargs)
+        eval_source = env_source + (" (the dataset names no separate eval env)" if from_dataset else "")
+    if eval_maze is not None:
+        notes.append(f"eval_maze: {maze}: evaluation envs from {eval_source}.")
+
+    # ------------------------------------------------------------ reference scores
+    low = high = None
+    if spec is not None and spec.found:
+        low, high = spec.ref_min_score, spec.ref_max_score
+        if low is None or high is None:
+            low = high = None
+            notes.append(
+                f"The dataset {name} stores no reference scores (ref_min_score/ref_max_score): evaluation "
+                "reports raw returns. D4RL's constants are not substituted: they hold for D4RL's episode "
+                "lengths and rewards."
+            )
+        else:
+            notes.append(f"Normalised scores use the dataset {name}'s reference scores {low} / {high}.")
+    return ResolvedEnvs(env_kwargs, eval_kwargs, maze, env_source, eval_source, low, high, notes)
+
+
 class OfflineExperimentManager(ExperimentManager):
     """rl-zoo's ExperimentManager, adapted for offline algorithms (see the module docstring).
 
@@ -211,6 +470,7 @@ class OfflineExperimentManager(ExperimentManager):
         super().__init__(*args, **kwargs)
         self.offline = is_offline_algo(self.algo)
         self.search_space: dict[str, Any] | None = None
+        self.resolved_envs: ResolvedEnvs | None = None  # set by _preprocess_hyperparams
         if self.offline and kwargs.get("config") is None and default_config(self.algo).is_file():
             self.config = str(default_config(self.algo))
 
@@ -246,7 +506,12 @@ class OfflineExperimentManager(ExperimentManager):
         if not self.offline:
             return super()._preprocess_hyperparams(hyperparams)
         hyperparams = dict(hyperparams)
-        yaml_eval_env_kwargs = hyperparams.pop("eval_env_kwargs", None)
+        # Training / evaluation env kwargs: the dataset's specs (env_from_dataset), eval_maze, the YAML's.
+        resolved = resolve_envs(hyperparams, self.env_name.gym_id, getattr(self.args, "env_kwargs", None))
+        self.resolved_envs = resolved
+        for key in (*_ENV_KEYS, "eval_env_kwargs"):
+            hyperparams.pop(key, None)
+        hyperparams["env_kwargs"] = resolved.env_kwargs
         self.search_space = hyperparams.pop("search_space", None)
         _search_space(self.search_space, with_refiner=True)  # fail early on a bad space
         result = super()._preprocess_hyperparams(hyperparams)
@@ -269,12 +534,24 @@ class OfflineExperimentManager(ExperimentManager):
             self.n_envs = 1
         if self._eval_env_kwargs_args is None:
             # rl-zoo builds eval envs from --eval-env-kwargs or the *command line* env kwargs only: use
-            # the YAML's eval_env_kwargs (the dataset's eval env spec) with --env-kwargs on top, else
-            # the env kwargs of the training env.
-            self.eval_env_kwargs = _eval_env_kwargs(
-                yaml_eval_env_kwargs, getattr(self.args, "env_kwargs", None), self.env_kwargs
-            )
+            # the resolved ones (the dataset's eval env spec, the data's env or the YAML's
+            # eval_env_kwargs, with --env-kwargs on top; see resolve_envs).
+            self.eval_env_kwargs = dict(resolved.eval_env_kwargs)
+        else:
+            resolved.eval_env_kwargs = dict(self._eval_env_kwargs_args)
+            resolved.eval_source = "--eval-env-kwargs (command line)"
+            resolved.notes.append(f"--eval-env-kwargs replaces the evaluation env (eval_maze {resolved.eval_maze} unused).")
+        for note in resolved.notes:
+            _note(note)
         return result
+
+    def _save_config(self, saved_hyperparams: dict[str, Any]) -> None:
+        if self.offline and self.resolved_envs is not None:
+            # Record the envs actually used (and which maze evaluation ran on) next to the YAML entry.
+            merged = {**saved_hyperparams, **self.resolved_envs.record()}
+            saved_hyperparams.clear()
+            saved_hyperparams.update((key, merged[key]) for key in sorted(merged))
+        super()._save_config(saved_hyperparams)
 
     # ------------------------------------------------------------------ training
     def learn(self, model: Any) -> None:
