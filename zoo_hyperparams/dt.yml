@@ -72,19 +72,41 @@ AntMaze_UMaze-v4:
   <<: *mujoco
   policy: MultiInputSeqPolicy  # Dict observations (observation, achieved_goal, desired_goal)
   dataset: D4RL/antmaze/umaze-v1
-  target_return: 1.0  # sparse reward 1 at the goal; CORL's DT antmaze config uses target 1.0
-  return_scale: 1.0  # returns are O(1): no scaling (CORL reward_scale 1.0)
-  # The dataset's env spec, from the script that built it (Farama minari-dataset-generation-scripts,
-  # scripts/antmaze/create_antmaze_dataset.py, "antmaze-umaze-v1"): AntMaze_UMaze-v4 (700-step
-  # episodes, reward_type sparse) with this map, continuing_task=True, reset_target=False (the
-  # goal stays put and reward accumulates while the ant is on it). Check it against
-  # minari.load_dataset("D4RL/antmaze/umaze-v1").spec.env_spec once downloaded.
+  # Minari's AntMaze sets are continuing tasks (continuing_task: true, reset_target: false, in the
+  # eval spec too): an episode does not end at the goal; the reward is 1 on every step the ant is
+  # within 0.45 of it, until the 700-step time limit, so dataset returns are in the hundreds (about
+  # 450-630 on average). CORL's DT antmaze config (target 1.0, reward_scale 1.0) is for D4RL's eval
+  # env, which ends the episode at the goal (returns 0 or 1): here a target of 1.0 would ask for a
+  # tiny fraction of what the data achieves, and unscaled returns-to-go would enter the network in
+  # the hundreds.
+  target_return: null  # the paper's rule: target = rtg_scale_factor (eta) * best dataset return
+  # eta 1: a return is at most 700 (one reward per step), so little above the best episode is reachable.
+  rtg_scale_factor: 1.0
+  # Returns-to-go / 100 are 0-7 inside the network (7 = the 700-step cap), the range DT's / 1000 gives
+  # MuJoCo returns (hopper's target 3.6 ... halfcheetah's 12).
+  return_scale: 100.0
+  # Env kwargs and episode length from the dataset's own env_spec / eval_env_spec (sb3_drdt3.zoo);
+  # env_kwargs / eval_env_kwargs below are the fallback (with a printed note) when the dataset is
+  # not in the local store.
+  env_from_dataset: true
+  # Evaluation maze. Minari's eval_env_spec for umaze is D4RL's "eval" maze (the data's maze turned
+  # by 180 degrees: walls, start and goal mirrored), a generalisation test (Minari issue #304).
+  # D4RL's and CORL's published antmaze-umaze numbers, which the DT literature compares with,
+  # evaluate on the maze the data was collected in, so that is the default here: `data`. Set
+  # `eval_maze: eval_spec` (or -params eval_maze:"'eval_spec'") for Minari's eval maze; the run's
+  # config.yml records which one (eval_maze, eval_env_kwargs, dataset_envs). Minari measured the
+  # dataset's reference scores (waypoint expert / random policy, 100 episodes) in the eval maze; by
+  # its symmetry they hold for the data's maze too.
+  eval_maze: data
+  # Fallback copy of the dataset's env spec, from the script that built it (Farama
+  # minari-dataset-generation-scripts, scripts/antmaze/create_antmaze_dataset.py, "antmaze-umaze-v1"):
+  # AntMaze_UMaze-v4 (700-step episodes, reward_type sparse) with this map.
   env_kwargs:
     maze_map: [[1, 1, 1, 1, 1], [1, "g", 0, 0, 1], [1, 1, 1, 0, 1], [1, "r", 0, 0, 1], [1, 1, 1, 1, 1]]
     continuing_task: true
     reset_target: false
-  # The dataset's eval_env_spec (same script: EVAL_ENV_MAPS["umaze"]); sb3_drdt3's zoo glue uses it
-  # for EvalCallback and enjoy (--eval-env-kwargs overrides it).
+  # Fallback copy of the dataset's eval_env_spec (same script: EVAL_ENV_MAPS["umaze"]); used with
+  # eval_maze: eval_spec only.
   eval_env_kwargs:
     maze_map: [[1, 1, 1, 1, 1], [1, 0, 0, "r", 1], [1, 0, 1, 1, 1], [1, 0, 0, "g", 1], [1, 1, 1, 1, 1]]
     continuing_task: true
@@ -93,17 +115,34 @@ AntMaze_UMaze-v4:
 AdroitHandPen-v1:
   <<: *mujoco
   dataset: D4RL/pen/human-v2
-  target_return: 3100  # CORL DT config pen/human_v1.yaml (target_returns [3100, 1550])
-  # Returns are O(1000) like locomotion (D4RL pen reference scores 96.262 / 3076.833), so they are
-  # scaled by 1000 (CORL's DT uses reward_scale 1.0, i.e. unscaled returns).
-  return_scale: 1000.0
-  # env spec: AdroitHandPen-v1 as registered (reward_type dense). D4RL's pen-*-v1 had 100-step
-  # episodes, the registered v1 env has 200: if `minari show D4RL/pen/human-v2` lists another
-  # max_episode_steps, set env_kwargs: {max_episode_steps: ...} to match it.
+  # Minari's pen v2 sets (scripts/adroit/recreate_adroit_pen.py) have 200-step episodes (human,
+  # cloned and expert); D4RL's pen-*-v1 had 100. D4RL's reference scores (96.262 / 3076.833) and
+  # CORL's DT target 3100 are for 100-step episodes, so neither is used: the target follows the
+  # dataset (the paper's rule) and normalised scores use the dataset's own reference scores when its
+  # metadata has them (else raw returns, with a printed note).
+  target_return: null  # eta * best dataset return
+  rtg_scale_factor: 1.0
+  return_scale: 1000.0  # up to ~61 per step (two orientation bonuses) over 200 steps: / 1000 as for MuJoCo
+  env_from_dataset: true  # episode length from the dataset's env_spec
+  env_kwargs:
+    max_episode_steps: 200  # fallback: the generation script's length (also the registered env's)
 
 AdroitHandDoor-v1:
   <<: *mujoco
   dataset: D4RL/door/human-v2
-  target_return: 2900  # CORL DT config door/human_v1.yaml (target_returns [2900, 1450])
-  return_scale: 1000.0  # D4RL door reference scores -56.512 / 2880.569
-  # env spec: AdroitHandDoor-v1 as registered (reward_type dense, 200-step episodes).
+  # Minari's door v2 sets (scripts/adroit/recreate_adroit_door.py) were recorded with 300-step
+  # episodes for human and cloned (the human demos last about 250-300 steps) and 200 for expert; the
+  # registered env truncates at 200, so the env takes the dataset's max_episode_steps. CORL's target
+  # 2900 and D4RL's reference scores (-56.512 / 2880.569) are for D4RL's 200-step episodes and D4RL's
+  # reward, so neither is used (target: the paper's rule; scores: the dataset's metadata).
+  # Reward sign: in the installed gymnasium-robotics (1.4.2) the door reward ADDS 0.1 * |palm - handle|
+  # where D4RL subtracts it (newer releases restore D4RL's sign), so its returns differ from D4RL's by
+  # 0.2 * that distance per step (the installed reward pays the hand for staying away from the handle).
+  # The dataset's rewards are those of the gymnasium-robotics that recreated it; compare returns with
+  # D4RL's only after checking which sign both used.
+  target_return: null  # eta * best dataset return
+  rtg_scale_factor: 1.0
+  return_scale: 1000.0  # up to ~20 per step (door bonuses) over 300 steps: / 1000 as for MuJoCo
+  env_from_dataset: true  # episode length from the dataset's env_spec
+  env_kwargs:
+    max_episode_steps: 300  # fallback: the script's human/cloned length (expert sets: 200)
