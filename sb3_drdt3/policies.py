@@ -12,6 +12,7 @@ These statistics are buffers of the policy, so a saved model predicts without it
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -19,7 +20,6 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
-from stable_baselines3.common.utils import is_vectorized_observation
 
 from sb3_drdt3.data import flatten_observation, flatten_space
 from sb3_drdt3.nn import DT3, DiffusionRefiner
@@ -276,8 +276,11 @@ class SeqPolicy(BasePolicy):
 
         :param observations: ``(n_envs, obs_dim)`` flattened raw observations.
         :param episode_start: ``(n_envs,)`` bool.
-        :param rewards: ``(n_envs,)`` rewards of the previous step (needed for continuing rows).
+        :param rewards: ``(n_envs,)`` rewards of the previous step (needed for continuing rows; the
+            rewards of rows that start an episode are ignored).
         :return: the new context; the newest action slot holds a zero placeholder.
+        :raises ValueError: ``rewards`` of the wrong length, or a non-finite reward (or one whose
+            return-to-go leaves float32's range) for a continuing row; nothing is changed then.
         """
         fresh = episode_start | (context.lengths == 0)
         if rewards is None:
@@ -289,7 +292,8 @@ class SeqPolicy(BasePolicy):
                     "`rewards=` to `model.predict` in a hand-written loop."
                 )
             rewards = np.zeros(len(fresh))
-        rewards = np.asarray(rewards, dtype=np.float64).reshape(-1)
+        last_rtg = context.returns_to_go[:, -1].astype(np.float64)
+        rewards, next_rtg = _checked_rewards(rewards, fresh, last_rtg)
         # Shift every window left by one and write the new step into the last slot.
         states = np.roll(context.states, -1, axis=1)
         actions = np.roll(context.actions, -1, axis=1)
@@ -297,9 +301,8 @@ class SeqPolicy(BasePolicy):
         timesteps = np.roll(context.timesteps, -1, axis=1)
         lengths = np.minimum(context.lengths + 1, self.context_len)
 
-        last_rtg = context.returns_to_go[:, -1].astype(np.float64)
         target = float(self.target_return.item())
-        rtg[:, -1] = np.where(fresh, target, last_rtg - rewards)
+        rtg[:, -1] = np.where(fresh, target, next_rtg)
         timesteps[:, -1] = np.where(fresh, 0, context.timesteps[:, -1] + 1)
         states[:, -1] = observations
         actions[:, -1] = 0.0
@@ -329,7 +332,14 @@ class SeqPolicy(BasePolicy):
         :param deterministic: mean path of the diffusion sampler (see :meth:`act`).
         :param rewards: ``(n_envs,)`` previous rewards; by default read from observations tagged by
             :class:`sb3_drdt3.wrappers.VecRewardFeedback`.
-        :return: actions ``(n_envs, *action_shape)`` in the env's bounds, and the new context.
+        :return: actions ``(n_envs, *action_shape)`` in the env's bounds (always finite), and the new
+            context. The ``state`` passed in is never modified, so after an error it is still valid.
+        :raises TypeError: an observation, flag or reward that is not real numbers, a dict for a Box
+            space (or the reverse), or a ``state`` that is not a DRDT3 context.
+        :raises ValueError: wrong shapes or lengths (observation, ``episode_start``, ``rewards``), a
+            ``state`` of another model or number of envs, missing Dict keys, a NaN/inf observation
+            or reward (the message names the env), or inputs so far outside the dataset's range
+            that the network overflows. Nothing of the failing call enters the context.
         """
         if self.training:
             self.set_training_mode(False)
@@ -340,19 +350,17 @@ class SeqPolicy(BasePolicy):
             )
         if rewards is None:
             rewards = get_prev_rewards(observation)
-        vectorized = is_vectorized_observation(observation, self.observation_space)
-        obs = flatten_observation(observation, self.observation_space).reshape(-1, self.obs_dim)
+        flat = flatten_observation(_numeric_observation(observation, self.observation_space), self.observation_space)
+        vectorized = flat.ndim == 2
+        obs = flat.reshape(-1, self.obs_dim)
         n_envs = obs.shape[0]
+        _check_finite_observations(obs)
 
-        context = SeqContext(*state) if state is not None else self.initial_context(n_envs)
-        if context.lengths.shape[0] != n_envs:
-            raise ValueError(
-                f"The context holds {context.lengths.shape[0]} envs but the observation has {n_envs}: "
-                "pass state=None when the number of envs changes."
-            )
-        if episode_start is None:
-            episode_start = np.zeros(n_envs, dtype=bool)
-        episode_start = np.asarray(episode_start, dtype=bool).reshape(-1)
+        if state is None:
+            context = self.initial_context(n_envs)
+        else:
+            context = _checked_context(state, n_envs, self.context_len, self.obs_dim, self.act_dim)
+        episode_start = _episode_start_flags(episode_start, n_envs)
         context = self.advance_context(context, obs, episode_start, rewards)
 
         k = self.context_len
@@ -362,9 +370,15 @@ class SeqPolicy(BasePolicy):
             # Through __call__ (forward calls act), so that `policy.compile()` speeds up acting.
             scaled = self(*(th.as_tensor(x, device=device) for x in (*context[:4], mask)), deterministic=deterministic)
         scaled_np = scaled.cpu().numpy()
+        _check_finite_actions(self, scaled_np, context)
         context.actions[:, -1] = scaled_np
         actions = self.unscale_action(scaled_np.reshape((-1, *self.action_space.shape)))  # SB3's, in numpy
         actions = np.clip(actions, self.action_space.low, self.action_space.high)
+        if not np.all(np.isfinite(actions)):
+            raise ValueError(
+                f"The action space {self.action_space} is too wide to unscale actions in float32 "
+                "(high - low overflows): use bounds within +-1e38."
+            )
         if not vectorized:
             actions = actions.squeeze(axis=0)
         return actions, context
@@ -385,6 +399,215 @@ class SeqPolicy(BasePolicy):
         ``model.policy.compile()`` (PyTorch's ``nn.Module.compile``) compiles the acting path: after a
         one-off compilation one env step runs about 2x faster on CPU, where per-op overhead dominates."""
         return self.act(*args, **kwargs)
+
+
+# ---------------------------------------------------------------------- input checks of predict
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_CONTEXT_FIELDS = ("states", "actions", "returns_to_go", "timesteps", "lengths")
+
+
+def _real_array(value: Any, what: str) -> np.ndarray:
+    """``value`` as a numpy array of real numbers (bool, int or float).
+
+    :raises TypeError: ``None``, strings, objects, complex numbers...
+    :raises ValueError: a ragged nested list.
+    """
+    if value is None or isinstance(value, (str, bytes, Mapping)):
+        raise TypeError(f"{what} must be a numeric array, got {type(value).__name__}.")
+    try:
+        array = np.asarray(value)
+    except (ValueError, TypeError, RuntimeError) as error:
+        raise ValueError(f"{what} cannot be read as a numeric array ({error}). Pass a numpy array.") from None
+    if array.dtype.kind not in "biuf":
+        raise TypeError(f"{what} has dtype {array.dtype}: pass real numbers (a float array).")
+    return array
+
+
+def _numeric_observation(observation: Any, space: spaces.Space, what: str = "observation") -> Any:
+    """The observation with every leaf a float32 array (keys and shapes are checked by the flattening).
+
+    :raises TypeError: a non-numeric leaf, a dict for a Box space or the reverse.
+    :raises ValueError: a Dict observation that lacks keys of the space (the message lists them).
+    """
+    if isinstance(space, spaces.Dict):
+        if not isinstance(observation, Mapping):
+            raise TypeError(
+                f"The observation space is a Dict with keys {list(space.spaces)}: pass {what} as a dict of "
+                f"arrays, got {type(observation).__name__}."
+            )
+        missing = [key for key in space.spaces if key not in observation]
+        if missing:
+            shapes = {key: tuple(sub.shape) if sub.shape is not None else "dict" for key, sub in space.spaces.items()}
+            raise ValueError(
+                f"{what} lacks key(s) {missing} (it has {sorted(map(str, observation))}). A Dict observation "
+                f"needs every key of the space, each of shape (n_envs, *shape) or unbatched: {shapes}."
+            )
+        out = dict(observation)
+        for key, sub in space.spaces.items():
+            out[key] = _numeric_observation(observation[key], sub, f"{what}[{key!r}]")
+        return out
+    if isinstance(observation, Mapping):
+        raise TypeError(
+            f"{what} is a dict but the observation space is {space}: pass an array of shape "
+            f"{tuple(space.shape)} or (n_envs, *{tuple(space.shape)})."
+        )
+    array = _real_array(observation, what)
+    with np.errstate(over="ignore"):  # values beyond float32's range become inf, reported next
+        return array.astype(np.float32, copy=False)
+
+
+def _check_finite_observations(obs: np.ndarray) -> None:
+    """Refuse NaN/inf in flat observations ``(n_envs, obs_dim)``, naming the envs and features.
+
+    :raises ValueError: an empty batch, or a non-finite value.
+    """
+    if obs.shape[0] == 0:
+        raise ValueError("The observation batch is empty (0 envs): pass at least one observation.")
+    finite = np.isfinite(obs)
+    if finite.all():
+        return
+    parts = []
+    for env in np.flatnonzero(~finite.all(axis=1))[:5]:
+        row = obs[env]
+        nan = np.flatnonzero(np.isnan(row)).tolist()
+        inf = np.flatnonzero(np.isinf(row)).tolist()
+        kinds = ([f"NaN at flat feature(s) {nan[:8]}"] if nan else []) + ([f"inf at flat feature(s) {inf[:8]}"] if inf else [])
+        parts.append(f"env {int(env)}: {', '.join(kinds)}")
+    raise ValueError(
+        f"Non-finite observation ({'; '.join(parts)}; values beyond float32's +-3.4e38 count as inf). "
+        "It would poison the env's K-step context and every later action of the episode, so it was "
+        "not used. Fix the environment (or clip its observations in a wrapper) before predict."
+    )
+
+
+def _episode_start_flags(episode_start: Any, n_envs: int) -> np.ndarray:
+    """``episode_start`` as ``(n_envs,)`` bool (``None``: all False).
+
+    :raises ValueError: a length other than ``n_envs`` or values other than booleans / 0 / 1.
+    """
+    if episode_start is None:
+        return np.zeros(n_envs, dtype=bool)
+    array = _real_array(episode_start, "episode_start")
+    flags = array.reshape(-1)
+    if flags.size != n_envs:
+        raise ValueError(
+            f"episode_start has {flags.size} value(s) (shape {array.shape}) for {n_envs} env(s): pass one "
+            f"flag per env, shape ({n_envs},), True where an episode starts. A single flag is never "
+            "broadcast to several envs."
+        )
+    if flags.dtype != np.bool_ and not np.isin(flags, (0, 1)).all():
+        raise ValueError(f"episode_start must hold booleans (or 0/1), got {flags[:8]}.")
+    return flags.astype(bool)
+
+
+def _checked_rewards(rewards: Any, fresh: np.ndarray, last_rtg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Check the previous rewards ``(n_envs,)`` and compute the continuing rows' return-to-go.
+
+    :param fresh: ``(n_envs,)`` rows that start an episode (their reward is ignored).
+    :param last_rtg: ``(n_envs,)`` float64 newest return-to-go of every row.
+    :return: the rewards as float64 (0 in fresh rows) and ``last_rtg - rewards`` ``(n_envs,)``.
+    :raises ValueError: a wrong length, or for a continuing row a non-finite reward or a return-to-go
+        beyond float32's range.
+    """
+    n_envs = len(fresh)
+    array = _real_array(rewards, "rewards")
+    values = array.reshape(-1).astype(np.float64)
+    if values.size != n_envs:
+        raise ValueError(
+            f"rewards has {values.size} value(s) (shape {array.shape}) for {n_envs} env(s): pass the "
+            f"previous step's reward of every env, shape ({n_envs},). A single reward is never broadcast "
+            "to several envs (each env's return-to-go needs its own)."
+        )
+    values = np.where(fresh, 0.0, values)
+    bad = np.flatnonzero(~np.isfinite(values))
+    if bad.size:
+        listing = ", ".join(f"env {int(i)}: {values[i]}" for i in bad[:8])
+        raise ValueError(
+            f"Non-finite reward ({listing}). It would make the return-to-go of the rest of the episode "
+            "non-finite, so it was not used. Fix the environment's rewards (or pass finite rewards=)."
+        )
+    next_rtg = last_rtg - values
+    bad = np.flatnonzero(np.abs(next_rtg) > _FLOAT32_MAX)
+    if bad.size:
+        listing = ", ".join(f"env {int(i)}: reward {values[i]:.3g}" for i in bad[:8])
+        raise ValueError(
+            f"The return-to-go leaves float32's range ({listing}): such rewards cannot be conditioned on. "
+            "Scale the rewards down (and the target return with them)."
+        )
+    return values, next_rtg
+
+
+def _checked_context(state: Any, n_envs: int, k: int, obs_dim: int, act_dim: int) -> SeqContext:
+    """``state`` as a :class:`SeqContext` of ``n_envs`` rows for a model with these sizes.
+
+    :raises TypeError: not the 5-array context this policy's ``predict`` returns.
+    :raises ValueError: a context of another model (K, observation or action size), of another
+        number of envs, or with impossible values.
+    """
+    fix = "pass the state returned by this model's predict, or state=None to start new episodes"
+    if not isinstance(state, (tuple, list)) or len(state) != len(_CONTEXT_FIELDS):
+        size = f" of {len(state)}" if isinstance(state, (tuple, list)) else ""
+        raise TypeError(
+            f"state is a {type(state).__name__}{size}, not a DRDT3 context (a SeqContext of 5 arrays "
+            f"{list(_CONTEXT_FIELDS)}; an RNN state of another algorithm does not fit): {fix}."
+        )
+    arrays = [_real_array(value, f"state.{name}") for name, value in zip(_CONTEXT_FIELDS, state)]
+    lengths = arrays[4]
+    if lengths.ndim != 1:
+        raise ValueError(f"state.lengths has shape {lengths.shape}, expected (n_envs,): {fix}.")
+    if lengths.shape[0] != n_envs:
+        raise ValueError(
+            f"The context holds {lengths.shape[0]} envs but the observation has {n_envs}: "
+            "pass state=None when the number of envs changes."
+        )
+    expected = {
+        "states": (n_envs, k, obs_dim),
+        "actions": (n_envs, k, act_dim),
+        "returns_to_go": (n_envs, k),
+        "timesteps": (n_envs, k),
+    }
+    for name, array in zip(_CONTEXT_FIELDS, arrays):
+        if name in expected and array.shape != expected[name]:
+            raise ValueError(
+                f"state.{name} has shape {array.shape} but this model keeps {expected[name]} (n_envs, "
+                f"K={k}, obs_dim={obs_dim}, act_dim={act_dim}): the state comes from another model. {fix[0].upper()}{fix[1:]}."
+            )
+    states, actions, rtg = (a.astype(np.float32, copy=False) for a in arrays[:3])
+    if arrays[3].dtype.kind not in "iu" or lengths.dtype.kind not in "iu":
+        raise ValueError(f"state.timesteps and state.lengths must be integer arrays: {fix}.")
+    timesteps, lengths = arrays[3].astype(np.int64, copy=False), lengths.astype(np.int64, copy=False)
+    if not (np.isfinite(states).all() and np.isfinite(actions).all() and np.isfinite(rtg).all()):
+        raise ValueError(f"state holds non-finite values (it was modified outside predict): {fix}.")
+    if (lengths < 0).any() or (lengths > k).any() or (timesteps < 0).any():
+        raise ValueError(f"state.lengths must lie in [0, {k}] and state.timesteps be >= 0: {fix}.")
+    return SeqContext(states, actions, rtg, timesteps, lengths)
+
+
+def _check_finite_actions(policy: SeqPolicy, scaled: np.ndarray, context: SeqContext) -> None:
+    """Refuse non-finite network outputs ``(n_envs, act_dim)`` before they enter the context.
+
+    :raises ValueError: inputs so extreme that the network overflows (the message names the envs).
+    :raises RuntimeError: the policy's own parameters are not finite.
+    """
+    bad = np.flatnonzero(~np.isfinite(scaled).all(axis=1))
+    if not bad.size:
+        return
+    if not all(bool(th.isfinite(p).all()) for p in policy.parameters()):
+        raise RuntimeError(
+            "The policy's parameters contain NaN/inf (training diverged, or they were overwritten), so "
+            "its actions are not finite. Load an earlier checkpoint, or retrain with a lower learning rate."
+        )
+    mean, std = policy.obs_mean.cpu().numpy().astype(np.float64), policy.obs_std.cpu().numpy().astype(np.float64)
+    listing = []
+    for env in bad[:5]:
+        z = float(np.max(np.abs((context.states[env].astype(np.float64) - mean) / std)))
+        g = float(np.max(np.abs(context.returns_to_go[env]))) / policy.return_scale
+        listing.append(f"env {int(env)}: |normalised observation| up to {z:.3g}, |return-to-go / return_scale| up to {g:.3g}")
+    raise ValueError(
+        f"The policy's action is not finite for {'; '.join(listing)}: these inputs lie so far outside the "
+        "dataset's range that the network overflows in float32, so they were not added to the context. "
+        "Check the observations and rewards you pass (units, scaling) and the target return."
+    )
 
 
 MlpSeqPolicy = SeqPolicy
