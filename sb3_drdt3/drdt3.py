@@ -11,8 +11,11 @@ so the paper's comparison is three class names.
 
 from __future__ import annotations
 
+import io
+import os
 import time
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -34,6 +37,7 @@ from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped
 
 from sb3_drdt3.data import DatasetError, TrajectoryBatch, TrajectoryBuffer, load_trajectories
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
+from sb3_drdt3.serialization import atomic_target, prepare_load
 from sb3_drdt3.wrappers import VecRewardFeedback
 
 SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
@@ -450,6 +454,64 @@ class DRDT3(BaseAlgorithm):
                 "DRDT3.load(path, env=env, dataset=...) or call model.set_env(env)."
             )
         return super()._setup_learn(*args, **kwargs)
+
+    # ------------------------------------------------------------------ atomic save, safe load
+    def save(
+        self,
+        path: str | os.PathLike | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """SB3's ``save`` (same zip format), atomic for a path: a complete file or the old one.
+
+        The zip is written to a temporary file in the destination folder and moved over ``path``
+        (``path.zip`` when ``path`` has no suffix) with ``os.replace`` once complete, so a crash or
+        kill during the save (``CheckpointCallback``, ``EvalCallback``'s ``best_model.zip``, rl-zoo's
+        final save) never destroys the last good model. File objects are written directly.
+        """
+        if isinstance(path, (str, os.PathLike)):
+            with atomic_target(path) as tmp:
+                super().save(tmp, exclude=exclude, include=include)
+        else:
+            super().save(path, exclude=exclude, include=include)
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfDRDT3],
+        path: str | os.PathLike | io.BufferedIOBase,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        trusted: bool = False,
+        **kwargs: Any,
+    ) -> SelfDRDT3:
+        """SB3's ``load``, safe by default: nothing in the file can run code.
+
+        The pickled entries of the zip's ``data`` are rebuilt by an allow-list unpickler
+        (:class:`sb3_drdt3.serialization.SafeUnpickler`: spaces, schedules, numpy arrays and
+        generators, policy classes); the weights are read with ``torch.load(weights_only=True)``.
+
+        :param path: the model file (``path`` or ``path.zip``) or a binary file object.
+        :param env: the env to evaluate on (optional); other arguments as in SB3's ``load``.
+        :param trusted: also unpickle types outside the allow-list (SB3's full cloudpickle), for a
+            file whose origin you trust, e.g. one saved with a schedule *function*.
+        :param kwargs: attributes to set on the loaded model (``dataset=...``, ``target_return=...``).
+        :raises ModelFileError: a truncated, corrupt or non-model file (a ``ValueError``; names the file).
+        :raises UnsafeModelError: the file asks for a type outside the allow-list (names the type).
+        """
+        source, custom_objects = prepare_load(path, custom_objects, trusted=trusted)
+        return super().load(
+            source,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
+
 
 
 class DT3(DRDT3):

@@ -64,19 +64,20 @@ from typing import Any
 import gymnasium as gym
 import minari
 import optuna
-import yaml
 from gymnasium.envs.registration import EnvSpec
 from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped
 
 from sb3_drdt3.data import TrajectoryBuffer
 from sb3_drdt3.data._minari import dataset_exists, env_specs, load_minari
 from sb3_drdt3.drdt3 import DRDT3, DT, DT3
+from sb3_drdt3.serialization import load_zoo_yaml, safe_yaml
 from sb3_drdt3.wrappers import VecRewardFeedback
 
 try:  # rl-zoo is an optional dependency (extra "zoo")
     import rl_zoo3.enjoy
     import rl_zoo3.exp_manager
     import rl_zoo3.train
+    import rl_zoo3.utils
     from rl_zoo3.exp_manager import ExperimentManager
     from rl_zoo3.hyperparams_opt import HYPERPARAMS_CONVERTER, HYPERPARAMS_SAMPLER
     from rl_zoo3.utils import ALGOS, StoreDict
@@ -630,8 +631,7 @@ def _offline_test_env(
         hyperparams.pop("search_space", None)
         args_path = Path(kwargs.get("stats_path") or "") / "args.yml"
         if kwargs.get("stats_path") and args_path.is_file():
-            with open(args_path) as file:
-                train_args = yaml.load(file, Loader=yaml.UnsafeLoader) or {}
+            train_args = load_zoo_yaml(args_path) or {}  # safe: rl-zoo's OrderedDicts and tuples only
             if train_args.get("eval_env_kwargs") is not None:  # --eval-env-kwargs given to train
                 yaml_eval_env_kwargs = train_args["eval_env_kwargs"]
         if yaml_eval_env_kwargs is not None:
@@ -659,5 +659,11 @@ def enjoy(argv: Sequence[str] | None = None) -> None:
             rl_zoo3.enjoy.enjoy()
             return
         create = _offline_test_env(rl_zoo3.enjoy.create_test_env, known.env_kwargs)
-        with _patched(rl_zoo3.enjoy, "create_test_env", create):
+        # rl-zoo reads the run's args.yml and config.yml with yaml.UnsafeLoader (any Python object):
+        # read them with a safe loader instead (the model itself loads safely in DRDT3.load).
+        with (
+            _patched(rl_zoo3.enjoy, "create_test_env", create),
+            _patched(rl_zoo3.enjoy, "yaml", safe_yaml),
+            _patched(rl_zoo3.utils, "yaml", safe_yaml),
+        ):
             rl_zoo3.enjoy.enjoy()

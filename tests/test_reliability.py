@@ -84,9 +84,10 @@ def toy_episodes(n: int = 12, dict_obs: bool = False, seed: int = 0) -> list[dic
 
 def tiny_model(env: gym.Env | None = None, dict_obs: bool = False, context_len: int = 3, **kwargs) -> DRDT3:
     env = env if env is not None else (ToyDictEnv() if dict_obs else ToyEnv())
+    policy_kwargs = {**TINY, **kwargs.pop("policy_kwargs", {})}
     model = DRDT3(
         "MlpSeqPolicy", env, dataset=toy_episodes(dict_obs=dict_obs), batch_size=8, context_len=context_len,
-        warmup_steps=1, seed=0, return_scale=10.0, policy_kwargs=TINY, **kwargs,
+        warmup_steps=1, seed=0, return_scale=10.0, policy_kwargs=policy_kwargs, **kwargs,
     )
     model.learn(3, log_interval=None)
     return model

@@ -1,0 +1,489 @@
+"""Atomic saving and safe loading of model zips, in SB3's zip format (unchanged).
+
+Saving (:func:`atomic_target`): SB3 writes the zip to a temporary file next to the destination
+(same folder, so the same file system), which is flushed to disk and then moved over the
+destination with :func:`os.replace`. A process killed at any moment leaves either the old complete
+file or the new complete file, never a truncated one; at worst a hidden ``.<name>.<pid>-<hex>.tmp``
+file stays behind, removed by the next save to the same path once its process is gone.
+
+Loading (:func:`prepare_load`): the zip is read once, checked (complete archive, CRC of every
+member, the members SB3 needs) and every pickled entry of its ``data`` member is unpickled with
+:class:`SafeUnpickler`, an allow-list unpickler in the spirit of ``torch.load(weights_only=True)``:
+it rebuilds only the types DRDT3 itself saves (gymnasium spaces, SB3's and rl-zoo's schedule
+classes, numpy arrays, scalars, dtypes and random generators, this package's policy and tagged
+observation classes, deques, paths and builtin containers) and refuses every other global with an
+:class:`UnsafeModelError` naming it. The decoded entries are handed to SB3's own ``load`` as
+``custom_objects``, so SB3 never runs its cloudpickle on them; SB3 already loads the ``.pth``
+members with ``weights_only=True``. ``trusted=True`` skips the allow-list (SB3's full unpickling)
+for a file whose origin the user trusts.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import contextlib
+import importlib
+import io
+import json
+import os
+import pathlib
+import pickle
+import sys
+import uuid
+import warnings
+import zipfile
+import zlib
+from collections.abc import Iterator
+from typing import Any
+
+__all__ = [
+    "ModelFileError",
+    "SafeUnpickler",
+    "UnsafeModelError",
+    "atomic_target",
+    "load_zoo_yaml",
+    "model_zip_path",
+    "prepare_load",
+    "safe_loads",
+    "safe_yaml",
+    "zoo_config_loader",
+]
+
+#: Zip members every DRDT3 model file has (SB3's layout).
+REQUIRED_MEMBERS: tuple[str, ...] = ("data", "policy.pth")
+
+# Exact globals the unpickler may return: (module, qualified name). Importing these modules is safe.
+_ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset(
+    {
+        # builtin containers and scalars (constructing them has no side effect)
+        *(("builtins", name) for name in (
+            "set", "frozenset", "slice", "range", "complex", "bytearray", "bytes", "tuple", "list",
+            "dict", "int", "float", "bool", "str",
+        )),
+        ("_codecs", "encode"),  # how protocol 2 pickles bytes
+        ("collections", "deque"),
+        ("collections", "OrderedDict"),
+        # pathlib (a str/Path dataset is saved with the model); pathlib._local on Python >= 3.13
+        *((module, name) for module in ("pathlib", "pathlib._local") for name in (
+            "Path", "PosixPath", "WindowsPath", "PurePath", "PurePosixPath", "PureWindowsPath",
+        )),
+        # numpy arrays, scalars, dtypes and random generators (numpy 2 "_core" and numpy 1 "core")
+        ("numpy", "dtype"),
+        ("numpy", "ndarray"),
+        *((f"numpy.{core}.{module}", name) for core in ("_core", "core") for module, name in (
+            ("multiarray", "_reconstruct"), ("multiarray", "scalar"), ("numeric", "_frombuffer"),
+        )),
+        ("numpy.random._pickle", "__generator_ctor"),
+        ("numpy.random._pickle", "__bit_generator_ctor"),
+        ("numpy.random._pickle", "__randomstate_ctor"),
+        ("numpy.random.bit_generator", "__pyx_unpickle_SeedSequence"),
+        ("numpy.random.bit_generator", "SeedSequence"),
+        ("numpy.random._generator", "Generator"),
+        ("numpy.random.mtrand", "RandomState"),
+        ("numpy.random._pcg64", "PCG64"),
+        ("numpy.random._pcg64", "PCG64DXSM"),
+        ("numpy.random._mt19937", "MT19937"),
+        ("numpy.random._philox", "Philox"),
+        ("numpy.random._sfc64", "SFC64"),
+        # learning-rate schedules: SB3's classes and rl-zoo's "lin_<value>"
+        ("stable_baselines3.common.utils", "FloatSchedule"),
+        ("stable_baselines3.common.utils", "LinearSchedule"),
+        ("stable_baselines3.common.utils", "ConstantSchedule"),
+        ("rl_zoo3.utils", "SimpleLinearSchedule"),
+        # observations tagged with rewards (a model's last observation)
+        ("sb3_drdt3.wrappers", "RewardTaggedArray"),
+        ("sb3_drdt3.wrappers", "RewardTaggedDict"),
+    }
+)
+
+# Module prefixes whose *classes* of the given kinds are allowed (see SafeUnpickler.find_class).
+_SPACE_MODULES = ("gymnasium.spaces",)
+_OPTIMIZER_MODULES = ("torch.optim",)
+
+
+class ModelFileError(ValueError):
+    """A model file is truncated, corrupt or not a model zip; the message names the file and the fix."""
+
+
+class UnsafeModelError(pickle.UnpicklingError):
+    """A model file's ``data`` asks to rebuild a type outside the safe-load allow-list."""
+
+
+def _within(module: str, prefixes: tuple[str, ...]) -> bool:
+    return any(module == prefix or module.startswith(prefix + ".") for prefix in prefixes)
+
+
+def _resolve(module: str, name: str) -> Any:
+    obj: Any = sys.modules[module]
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _allowed_class(module: str, name: str) -> type | None:
+    """The class ``module.name`` when it is one of the kinds DRDT3 saves, else None.
+
+    A class in a module that is not imported yet is only imported when the module belongs to a
+    package that is safe to import (gymnasium's spaces, torch.optim, this package); a subclass of
+    :class:`~sb3_drdt3.policies.SeqPolicy` defined elsewhere (a user's policy) must be imported
+    by the user before loading.
+    """
+    safe_to_import = _within(module, (*_SPACE_MODULES, *_OPTIMIZER_MODULES, "sb3_drdt3"))
+    if module not in sys.modules:
+        if not safe_to_import:
+            return None
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            return None
+    try:
+        obj = _resolve(module, name)
+    except AttributeError:
+        return None
+    if not isinstance(obj, type):
+        return None
+    from gymnasium import spaces
+
+    from sb3_drdt3.policies import SeqPolicy
+
+    if issubclass(obj, spaces.Space) and _within(obj.__module__, _SPACE_MODULES):
+        return obj
+    if issubclass(obj, SeqPolicy):
+        return obj
+    if _within(module, _OPTIMIZER_MODULES):
+        import torch
+
+        if issubclass(obj, torch.optim.Optimizer):
+            return obj
+    return None
+
+
+class SafeUnpickler(pickle.Unpickler):
+    """An unpickler that only rebuilds the types DRDT3 saves in a model's ``data``.
+
+    Allowed: the exact globals of an internal allow-list (builtin containers, deque, OrderedDict,
+    pathlib paths, numpy arrays/scalars/dtypes/random generators, SB3's ``FloatSchedule``,
+    ``LinearSchedule``, ``ConstantSchedule``, rl-zoo's ``SimpleLinearSchedule``, this package's
+    tagged observations), gymnasium space classes, torch optimizer classes and
+    :class:`~sb3_drdt3.policies.SeqPolicy` subclasses. Anything else (functions pickled by value,
+    ``os.system``, ``builtins.eval``, arbitrary classes...) raises :class:`UnsafeModelError`.
+
+    :param file: a binary file holding one pickle.
+    :param what: what is being unpickled, for the error message (e.g. ``"'m.zip' entry 'lr_schedule'"``).
+    :param key: the model ``data`` entry being unpickled (for the ``custom_objects`` hint), if any.
+    """
+
+    def __init__(self, file: io.BufferedIOBase, what: str, key: str | None = None) -> None:
+        super().__init__(file)
+        self.what = what
+        self.key = key
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _ALLOWED_GLOBALS:
+            if module not in sys.modules:
+                importlib.import_module(module)
+            return _resolve(module, name)
+        obj = _allowed_class(module, name)
+        if obj is not None:
+            return obj
+        replace = (
+            f"replace the entry with `DRDT3.load(path, custom_objects={{{self.key!r}: <value>}})`"
+            if self.key is not None
+            else "replace the entry with `custom_objects`"
+        )
+        raise UnsafeModelError(
+            f"Refusing to load {self.what}: it asks for `{module}.{name}`, which is not among the "
+            "types DRDT3 saves (gymnasium spaces, SB3 schedules, numpy arrays and generators, "
+            "SeqPolicy classes), and unpickling it could run arbitrary code. If you trust the file's "
+            f"origin, load it with `DRDT3.load(path, trusted=True)`; or {replace} (a schedule function "
+            "saved as learning_rate: custom_objects={'learning_rate': 1e-4, 'lr_schedule': lambda _: "
+            "1e-4}). A SeqPolicy subclass of your own is allowed once its module is imported."
+        )
+
+
+def safe_loads(data: bytes, what: str = "pickled data", key: str | None = None) -> Any:
+    """Unpickle ``data`` with :class:`SafeUnpickler` (see there for what is allowed).
+
+    :param what: what ``data`` is, for the error message.
+    :param key: the model ``data`` entry it is, for the error message's ``custom_objects`` hint.
+    :raises UnsafeModelError: a type outside the allow-list.
+    """
+    return SafeUnpickler(io.BytesIO(data), what, key).load()
+
+
+# ---------------------------------------------------------------------------- saving
+def model_zip_path(path: str | os.PathLike) -> pathlib.Path:
+    """Where SB3's ``save(path)`` writes: ``path`` plus ``.zip`` when it has no suffix."""
+    target = pathlib.Path(path)
+    if target.suffix == "":
+        target = target.with_name(target.name + ".zip")
+    return target
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_temporaries(target: pathlib.Path) -> None:
+    """Delete temporary files of ``target`` left by saves whose process no longer runs."""
+    prefix = f".{target.name}."
+    try:
+        names = os.listdir(target.parent)
+    except OSError:
+        return
+    for name in names:
+        if not (name.startswith(prefix) and name.endswith(".tmp")):
+            continue
+        pid = name[len(prefix):-len(".tmp")].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            with contextlib.suppress(OSError):
+                os.unlink(target.parent / name)
+
+
+def _fsync_path(path: pathlib.Path, directory: bool = False) -> None:
+    flags = os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if directory else 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError:
+        if directory:  # some platforms cannot open folders: the rename is still atomic
+            return
+        raise
+    try:
+        os.fsync(fd)
+    except OSError:
+        if not directory:
+            raise
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_target(path: str | os.PathLike, suffix: str = "zip") -> Iterator[pathlib.Path]:
+    """Yield a temporary path to write to; on success it replaces ``path`` atomically.
+
+    ``path`` gets ``.<suffix>`` when it has none, ``_2`` when it is a folder (SB3's rules). The temporary file sits in the
+    destination folder (created if missing) and is flushed to disk before :func:`os.replace`. On
+    an exception it is removed and the destination is untouched.
+
+    :param path: the destination.
+    :param suffix: the suffix added to a suffix-less ``path``.
+    :return: (yields) the temporary path; the caller writes the complete file there.
+    """
+    target = pathlib.Path(path)
+    if target.suffix == "" and suffix:
+        target = target.with_name(f"{target.name}.{suffix}")
+    if target.is_dir():  # SB3's rule for a destination that is a folder
+        warnings.warn(f"Path '{target}' is a folder. Will save instead to {target}_2", stacklevel=3)
+        target = target.with_name(f"{target.name}_2")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(target)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}-{uuid.uuid4().hex[:12]}.tmp")
+    try:
+        yield tmp
+        _fsync_path(tmp)
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_path(target.parent, directory=True)
+
+
+# ---------------------------------------------------------------------------- loading
+def _read_source(path: str | os.PathLike | io.BufferedIOBase) -> tuple[bytes, str]:
+    """The bytes of a model file and its name for messages (``path``, else ``path.zip``, like SB3)."""
+    if isinstance(path, (str, os.PathLike)):
+        candidate = pathlib.Path(path)
+        if not candidate.is_file():
+            with_zip = pathlib.Path(f"{candidate}.zip")
+            if with_zip.is_file():
+                candidate = with_zip
+            elif not candidate.exists():
+                raise FileNotFoundError(
+                    f"No model file at {str(candidate)!r} (nor {str(with_zip)!r}). Check the path: "
+                    "model.save(path) writes path.zip when path has no suffix."
+                )
+        try:
+            return candidate.read_bytes(), repr(str(candidate))
+        except IsADirectoryError as error:
+            raise ModelFileError(f"{str(candidate)!r} is a folder, not a model file.") from error
+    if hasattr(path, "read"):
+        if hasattr(path, "seek"):
+            with contextlib.suppress(OSError, ValueError):
+                path.seek(0)
+        data = path.read()
+        if not isinstance(data, (bytes, bytearray)):
+            raise TypeError(f"The file object {path!r} must be opened in binary mode ('rb').")
+        return bytes(data), f"the file object {getattr(path, 'name', path)!r}"
+    raise TypeError(f"path must be a str, a pathlib.Path or a binary file object, got {type(path).__name__}.")
+
+
+def _corrupt(name: str, problem: str) -> ModelFileError:
+    return ModelFileError(
+        f"Model file {name} is truncated or corrupt: {problem}. It is not a complete model zip (a copy "
+        "or download that stopped early, or a file written by an interrupted save of an older "
+        "version). Load an intact copy, e.g. an earlier checkpoint, or save the model again."
+    )
+
+
+def _read_data(raw: bytes, name: str) -> dict[str, Any]:
+    """Check the zip and return its ``data`` member parsed as JSON (serialized entries still encoded)."""
+    try:
+        with zipfile.ZipFile(io.BytesIO(raw)) as archive:
+            names = archive.namelist()
+            bad = archive.testzip()
+            if bad is not None:
+                raise _corrupt(name, f"member {bad!r} fails its CRC check")
+            missing = [member for member in REQUIRED_MEMBERS if member not in names]
+            if missing:
+                raise ModelFileError(
+                    f"Model file {name} lacks {missing} (members: {names}): it is not a model saved by "
+                    "DRDT3.save (or it is damaged). Load a file written by model.save."
+                )
+            text = archive.read("data").decode("utf-8")
+    except ModelFileError:
+        raise
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, UnicodeDecodeError, ValueError) as error:
+        raise _corrupt(name, f"{type(error).__name__}: {error}") from error
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise _corrupt(name, f"its 'data' member is not valid JSON ({error})") from error
+    if not isinstance(data, dict):
+        raise _corrupt(name, "its 'data' member is not a JSON object")
+    return data
+
+
+def prepare_load(
+    path: str | os.PathLike | io.BufferedIOBase,
+    custom_objects: dict[str, Any] | None = None,
+    trusted: bool = False,
+) -> tuple[io.BytesIO, dict[str, Any] | None]:
+    """Read and check a model zip; decode its pickled ``data`` entries safely.
+
+    :param path: the model file (SB3 rules: ``path`` or ``path.zip``) or a binary file object.
+    :param custom_objects: SB3's replacements for ``data`` entries (those are not decoded).
+    :param trusted: skip the allow-list: SB3 unpickles the entries itself (arbitrary code may run).
+    :return: the file's bytes (to hand to SB3's ``load``) and the ``custom_objects`` to pass it:
+        the user's, plus every pickled entry already decoded by :class:`SafeUnpickler`.
+    :raises FileNotFoundError: no such file.
+    :raises ModelFileError: a truncated or corrupt file, or one that is not a model zip.
+    :raises UnsafeModelError: an entry needs a type outside the allow-list (and not ``trusted``).
+    """
+    if custom_objects is not None and not isinstance(custom_objects, dict):
+        raise TypeError(f"custom_objects must be a dict or None, got {type(custom_objects).__name__}.")
+    raw, name = _read_source(path)
+    data = _read_data(raw, name)
+    if trusted:
+        return io.BytesIO(raw), custom_objects
+    decoded: dict[str, Any] = dict(custom_objects or {})
+    for key, item in data.items():
+        if key in decoded or not (isinstance(item, dict) and ":serialized:" in item):
+            continue
+        what = f"{name} entry {key!r} (saved as {item.get(':type:', 'an object')})"
+        try:
+            payload = base64.b64decode(str(item[":serialized:"]).encode(), validate=True)
+        except (binascii.Error, ValueError) as error:
+            raise _corrupt(name, f"entry {key!r} is not valid base64 ({error})") from error
+        try:
+            decoded[key] = safe_loads(payload, what, key)
+        except UnsafeModelError:
+            raise
+        except Exception as error:  # noqa: BLE001 - any failure of a damaged pickle
+            raise _corrupt(name, f"entry {key!r} cannot be unpickled ({type(error).__name__}: {error})") from error
+    return io.BytesIO(raw), decoded
+
+
+# ---------------------------------------------------------------------------- rl-zoo's YAML files
+def _yaml_loader() -> type:
+    import yaml
+
+    class ZooConfigLoader(yaml.SafeLoader):
+        """PyYAML's SafeLoader plus the two Python tags rl-zoo's ``args.yml``/``config.yml`` hold.
+
+        rl-zoo writes them with ``yaml.dump`` of an ``OrderedDict`` (tag
+        ``!!python/object/apply:collections.OrderedDict``), with tuples as ``!!python/tuple``, and
+        reads them back with ``yaml.UnsafeLoader``, which builds any Python object a file names.
+        This loader builds those two and refuses every other ``!!python/...`` tag.
+        """
+
+    def ordered_dict(loader: yaml.SafeLoader, node: yaml.Node) -> Any:
+        from collections import OrderedDict
+
+        args = loader.construct_sequence(node, deep=True)
+        if len(args) > 1 or (args and not isinstance(args[0], list)):
+            raise yaml.constructor.ConstructorError(
+                None, None, "an OrderedDict takes one list of [key, value] pairs", node.start_mark
+            )
+        return OrderedDict(*args)
+
+    def python_tuple(loader: yaml.SafeLoader, node: yaml.Node) -> tuple:
+        return tuple(loader.construct_sequence(node, deep=True))
+
+    ZooConfigLoader.add_constructor("tag:yaml.org,2002:python/object/apply:collections.OrderedDict", ordered_dict)
+    ZooConfigLoader.add_constructor("tag:yaml.org,2002:python/tuple", python_tuple)
+    return ZooConfigLoader
+
+
+_ZOO_LOADER: type | None = None
+
+
+def zoo_config_loader() -> type:
+    """The YAML loader class for rl-zoo's run files (see ``ZooConfigLoader`` above); built once."""
+    global _ZOO_LOADER
+    if _ZOO_LOADER is None:
+        _ZOO_LOADER = _yaml_loader()
+    return _ZOO_LOADER
+
+
+def load_zoo_yaml(source: Any, name: str | None = None) -> Any:
+    """Read rl-zoo's ``args.yml``/``config.yml`` without building arbitrary Python objects.
+
+    :param source: a path (str or ``os.PathLike``), an open text file, or YAML text (give ``name``).
+    :param name: what ``source`` is, for messages (default: the path, or the file's ``name``).
+    :raises ValueError: the file asks for a Python object other than an OrderedDict or a tuple.
+    """
+    import yaml
+
+    if isinstance(source, os.PathLike) or (isinstance(source, str) and name is None):
+        with open(source) as file:
+            return load_zoo_yaml(file, repr(str(source)))
+    name = name or repr(str(getattr(source, "name", "the YAML document")))
+    try:
+        return yaml.load(source, Loader=zoo_config_loader())  # noqa: S506 - a SafeLoader subclass
+    except yaml.constructor.ConstructorError as error:
+        raise ValueError(
+            f"{name} asks YAML to build a Python object ({error.problem}), which rl-zoo's own args.yml and "
+            "config.yml never need beyond OrderedDicts and tuples; it is not read, as building it could "
+            "run code. Check where the file came from, or regenerate it by training again."
+        ) from error
+
+
+class _SafeYaml:
+    """Stand-in for the ``yaml`` module inside rl-zoo's enjoy: ``yaml.load`` uses :func:`load_zoo_yaml`.
+
+    Whatever ``Loader`` rl-zoo asks for (``yaml.UnsafeLoader``), the safe zoo loader is used;
+    everything else is PyYAML's.
+    """
+
+    def __getattr__(self, name: str) -> Any:
+        import yaml
+
+        if name in ("UnsafeLoader", "FullLoader", "Loader"):
+            return zoo_config_loader()
+        return getattr(yaml, name)
+
+    @staticmethod
+    def load(stream: Any, Loader: Any = None) -> Any:  # noqa: N803 - PyYAML's signature
+        return load_zoo_yaml(stream, repr(str(getattr(stream, "name", "the YAML document"))))
+
+
+#: The module stand-in that :func:`sb3_drdt3.zoo.enjoy` puts in place of ``yaml`` in rl-zoo's modules.
+safe_yaml = _SafeYaml()

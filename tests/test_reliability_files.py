@@ -1,0 +1,295 @@
+"""Reliability and security of model files: atomic saves, truncated/corrupt zips, safe loading, zoo YAML.
+
+The fault test forks a process that saves in a loop, SIGKILLs it at random moments and checks that
+the file on disk always loads, and holds one of the two models that were being saved.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import os
+import pickle
+import signal
+import time
+import zipfile
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+import yaml
+from stable_baselines3.common import save_util
+from stable_baselines3.common.callbacks import CheckpointCallback
+from stable_baselines3.common.utils import LinearSchedule
+from test_reliability import ToyEnv, tiny_model, toy_episodes
+
+from sb3_drdt3 import DRDT3, DT
+from sb3_drdt3.serialization import ModelFileError, UnsafeModelError, load_zoo_yaml
+
+th.set_num_threads(1)
+N_KILLS = 20
+
+
+@pytest.fixture(scope="module")
+def model() -> DRDT3:
+    return tiny_model()
+
+
+def params(model: DRDT3) -> th.Tensor:
+    return th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+
+def actions(model: DRDT3) -> np.ndarray:
+    obs = np.linspace(-1, 1, 6, dtype=np.float32).reshape(2, 3)
+    return model.predict(obs, None, np.ones(2, bool), deterministic=True, rewards=np.zeros(2))[0]
+
+
+def forbid_cloudpickle(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Make SB3's own (unrestricted) unpickling of ``data`` entries fail if it is ever reached."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("SB3's cloudpickle.loads ran on the model's data")
+
+    monkeypatch.setattr(save_util.cloudpickle, "loads", refuse)
+
+
+def rewrite_data(path: Path, out: Path, key: str, payload: bytes) -> None:
+    """Copy the model zip ``path`` to ``out`` with the data entry ``key`` replaced by a raw pickle."""
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(members["data"])
+    data[key] = {":type:": "<class 'object'>", ":serialized:": base64.b64encode(payload).decode()}
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(out, "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, content)
+
+
+class _Exec:
+    """Pickles as ``exec(code)``: the classic malicious payload (here it only writes a marker file)."""
+
+    def __init__(self, code: str) -> None:
+        self.code = code
+
+    def __reduce__(self):
+        return (exec, (self.code,))
+
+
+class _System:
+    """Pickles as ``os.system(command)``."""
+
+    def __init__(self, command: str) -> None:
+        self.command = command
+
+    def __reduce__(self):
+        return (os.system, (self.command,))
+
+
+# ---------------------------------------------------------------------------- safe loading
+@pytest.mark.parametrize(
+    "variant",
+    ["default", "linear_schedule", "zoo_schedule", "path_dataset", "adam", "dt", "dict_obs"],
+)
+def test_models_drdt3_saves_load_by_default_without_unrestricted_unpickling(variant, tmp_path, monkeypatch):
+    kwargs: dict = {}
+    if variant == "linear_schedule":
+        kwargs["learning_rate"] = LinearSchedule(1e-3, 1e-4, 1.0)
+    elif variant == "zoo_schedule":
+        from rl_zoo3.utils import linear_schedule
+
+        kwargs["learning_rate"] = linear_schedule(1e-3)
+    elif variant == "adam":
+        kwargs["policy_kwargs"] = {"optimizer_class": th.optim.Adam}
+    if variant == "dt":
+        model = DT("MlpSeqPolicy", ToyEnv(), dataset=toy_episodes(), batch_size=8,
+                   context_len=3, seed=0, policy_kwargs={"embed_dim": 16, "n_heads": 1})
+        model.learn(2, log_interval=None)
+    else:
+        model = tiny_model(dict_obs=variant == "dict_obs", **kwargs)
+    if variant == "path_dataset":
+        model.dataset = tmp_path / "data.npz"
+    model.save(tmp_path / "m")
+    forbid_cloudpickle(monkeypatch)
+    loaded = type(model).load(tmp_path / "m")
+    th.testing.assert_close(params(loaded), params(model), rtol=0, atol=0)
+    assert loaded.observation_space == model.observation_space and loaded.action_space == model.action_space
+    assert loaded._rng.bit_generator.state == model._rng.bit_generator.state
+    assert loaded.lr_schedule(0.5) == pytest.approx(model.lr_schedule(0.5))
+    assert loaded.policy_class is model.policy_class
+    if variant == "path_dataset":
+        assert loaded.dataset == tmp_path / "data.npz"
+    if variant == "adam":
+        assert isinstance(loaded.policy.optimizer, th.optim.Adam)
+    if variant != "dict_obs":
+        np.testing.assert_array_equal(actions(loaded), actions(model))
+
+
+def test_a_crafted_pickle_is_refused_naming_the_type_and_runs_nothing(model, tmp_path):
+    model.save(tmp_path / "good.zip")
+    marker = tmp_path / "pwned"
+    payload = pickle.dumps(_Exec(f"open({str(marker)!r}, 'w').write('x')"), protocol=4)
+    rewrite_data(tmp_path / "good.zip", tmp_path / "evil.zip", "_last_obs", payload)
+    with pytest.raises(UnsafeModelError, match=r"entry '_last_obs'.*`builtins.exec`.*trusted=True") as info:
+        DRDT3.load(tmp_path / "evil.zip")
+    assert "evil.zip" in str(info.value) and "custom_objects={'_last_obs'" in str(info.value)
+    assert not marker.exists()
+    # Other classic payloads: os.system, a function pickled by value, an arbitrary class.
+    for payload, named in (
+        (pickle.dumps(_System("true")), f"{os.system.__module__}.system"),
+        (__import__("cloudpickle").dumps(lambda p: 1e-3 * p), "cloudpickle"),
+        (pickle.dumps(OrderedDict(a=io.StringIO("x"))), "_io.StringIO"),
+    ):
+        rewrite_data(tmp_path / "good.zip", tmp_path / "evil2.zip", "lr_schedule", payload)
+        with pytest.raises(UnsafeModelError, match=named.replace(".", r"\.")):
+            DRDT3.load(tmp_path / "evil2.zip")
+    # A file the user trusts: the opt-in runs SB3's full unpickling (here: the marker is written) ...
+    DRDT3.load(tmp_path / "evil.zip", trusted=True)
+    assert marker.read_text() == "x"
+    # ... and custom_objects replaces an entry without unpickling it.
+    marker.unlink()
+    loaded = DRDT3.load(tmp_path / "evil.zip", custom_objects={"_last_obs": None})
+    assert loaded._last_obs is None and not marker.exists()
+    np.testing.assert_array_equal(actions(loaded), actions(model))
+
+
+def test_schedule_functions_need_the_opt_in(tmp_path):
+    model = tiny_model(learning_rate=lambda progress: 1e-3 * progress)
+    model.save(tmp_path / "m")
+    with pytest.raises(UnsafeModelError, match="learning_rate"):
+        DRDT3.load(tmp_path / "m")
+    assert DRDT3.load(tmp_path / "m", trusted=True).learning_rate(0.5) == pytest.approx(5e-4)
+    lr = {"learning_rate": 1e-4, "lr_schedule": lambda _: 1e-4}
+    assert DRDT3.load(tmp_path / "m", custom_objects=lr).lr_schedule(1.0) == 1e-4
+
+
+# ---------------------------------------------------------------------------- corrupt files
+def test_truncated_or_corrupt_model_files_name_the_file(model, tmp_path):
+    model.save(tmp_path / "m.zip")
+    raw = (tmp_path / "m.zip").read_bytes()
+    cases = {
+        "empty.zip": b"",
+        "half.zip": raw[: len(raw) // 2],
+        "minus1.zip": raw[:-1],
+        "garbage.zip": np.random.default_rng(0).bytes(4000),
+        "head.zip": raw[:200],
+    }
+    # One flipped byte inside the stored weights: the zip's CRC check catches it.
+    with zipfile.ZipFile(tmp_path / "m.zip") as archive:
+        info = archive.getinfo("policy.pth")
+    flip = info.header_offset + 30 + len(info.filename) + info.file_size // 2
+    cases["flipped.zip"] = raw[:flip] + bytes([raw[flip] ^ 0xFF]) + raw[flip + 1:]
+    for name, content in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ModelFileError, match="truncated or corrupt") as error:
+            DRDT3.load(tmp_path / name)
+        assert name in str(error.value), error.value
+    # A valid zip that is not a model (SB3 says "No data found").
+    with zipfile.ZipFile(tmp_path / "other.zip", "w") as archive:
+        archive.writestr("readme.txt", "hello")
+    with pytest.raises(ModelFileError, match=r"other.zip.*lacks \['data', 'policy.pth'\]"):
+        DRDT3.load(tmp_path / "other.zip")
+    with pytest.raises(FileNotFoundError, match="nope.zip"):
+        DRDT3.load(tmp_path / "nope")
+    # A file object works as with SB3.
+    with open(tmp_path / "m.zip", "rb") as file:
+        np.testing.assert_array_equal(actions(DRDT3.load(file)), actions(model))
+
+
+# ---------------------------------------------------------------------------- atomic saving
+def test_a_save_that_fails_midway_keeps_the_previous_file(model, tmp_path, monkeypatch):
+    model.save(tmp_path / "m")
+    before = (tmp_path / "m.zip").read_bytes()
+    real_save = th.save
+
+    def crash(obj, file, *args, **kwargs):
+        file.write(b"partial")
+        raise KeyboardInterrupt  # as if interrupted while writing the weights
+
+    monkeypatch.setattr(th, "save", crash)
+    with pytest.raises(KeyboardInterrupt):
+        model.save(tmp_path / "m")
+    monkeypatch.setattr(th, "save", real_save)
+    assert (tmp_path / "m.zip").read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == ["m.zip"]  # no temporary file left behind
+    np.testing.assert_array_equal(actions(DRDT3.load(tmp_path / "m")), actions(model))
+
+
+def test_sb3_tools_still_read_the_files_and_checkpoints_go_through_save(model, tmp_path):
+    model.save(tmp_path / "m")  # no suffix: .zip added, as SB3 does
+    data, params_, _ = save_util.load_from_zip_file(tmp_path / "m.zip")
+    assert set(params_) == {"policy", "policy.optimizer"} and data["context_len"] == model.context_len
+    (tmp_path / "folder.zip").mkdir()
+    with pytest.warns(UserWarning, match="is a folder"):
+        model.save(tmp_path / "folder.zip")  # SB3's rule: saved to folder.zip_2
+    assert (tmp_path / "folder.zip_2").is_file()
+    ckpt = CheckpointCallback(save_freq=1, save_path=str(tmp_path / "ckpt"), name_prefix="c")
+    model.learn(2, callback=ckpt, reset_num_timesteps=False, log_interval=None)
+    assert all(name.startswith("c_") and name.endswith("_steps.zip") for name in os.listdir(tmp_path / "ckpt"))
+
+
+def _save_forever(models: list[DRDT3], path: Path) -> None:
+    """Child process: save the two models alternately until killed."""
+    try:
+        i = 0
+        while True:
+            models[i % 2].save(path)
+            i += 1
+    finally:
+        os._exit(0)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_sigkill_at_random_moments_of_a_save_loop_never_breaks_the_file(tmp_path, capsys):
+    a, b = tiny_model(), tiny_model(learning_rate=1e-2)
+    b.learn(3, reset_num_timesteps=False, log_interval=None)
+    expected = [params(a), params(b)]
+    assert not th.equal(*expected)
+    path = tmp_path / "m.zip"
+    a.save(path)
+    gen = np.random.default_rng(0)
+    seen = [0, 0]
+    start = time.perf_counter()
+    for _ in range(N_KILLS):
+        pid = os.fork()
+        if pid == 0:
+            _save_forever([a, b], path)
+        time.sleep(float(gen.uniform(0.02, 0.2)))
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        loaded = params(DRDT3.load(path))  # always a complete file ...
+        match = [th.equal(loaded, p) for p in expected]
+        assert any(match)  # ... holding one of the two models
+        seen[match.index(True)] += 1
+    leftovers = [name for name in os.listdir(tmp_path) if name != "m.zip"]
+    assert len(leftovers) <= 1 and all(name.startswith(".m.zip.") for name in leftovers)
+    with capsys.disabled():
+        print(f"\nsave fault test: {N_KILLS} SIGKILLs during saves in {time.perf_counter() - start:.1f} s, "
+              f"every file loaded (model A {seen[0]}x, model B {seen[1]}x)")
+
+
+# ---------------------------------------------------------------------------- rl-zoo YAML
+def test_zoo_run_files_are_read_without_unsafe_yaml(tmp_path):
+    args = OrderedDict([("algo", "drdt3"), ("env_kwargs", {"size": (2, 3)}), ("eval_env_kwargs", None)])
+    (tmp_path / "args.yml").write_text(yaml.dump(args))  # exactly how rl-zoo writes it
+    loaded = load_zoo_yaml(tmp_path / "args.yml")
+    assert loaded == args and isinstance(loaded, OrderedDict) and loaded["env_kwargs"]["size"] == (2, 3)
+    marker = tmp_path / "pwned"
+    evil = f"!!python/object/apply:os.system ['touch {marker}']\n"
+    (tmp_path / "config.yml").write_text(evil)
+    with pytest.raises(ValueError, match="config.yml.*Python object"):
+        load_zoo_yaml(tmp_path / "config.yml")
+    assert not marker.exists()
+    # rl-zoo's enjoy reads through our stand-in for its `yaml` module.
+    import rl_zoo3.enjoy
+    import rl_zoo3.utils
+
+    from sb3_drdt3 import zoo
+    from sb3_drdt3.serialization import safe_yaml
+
+    with zoo._patched(rl_zoo3.utils, "yaml", safe_yaml):
+        with pytest.raises(ValueError, match="Python object"):
+            rl_zoo3.utils.get_saved_hyperparams(str(tmp_path))
+    assert not marker.exists()
