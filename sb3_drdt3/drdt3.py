@@ -33,7 +33,7 @@ from stable_baselines3.common.callbacks import (
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_drdt3.data import DatasetError, TrajectoryBatch, TrajectoryBuffer, load_trajectories
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
@@ -261,7 +261,9 @@ class DRDT3(BaseAlgorithm):
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
         env = BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
-        if not is_vecenv_wrapped(env, VecRewardFeedback):
+        # The tag must come from the outermost wrapper: a VecRewardFeedback further in a user's chain
+        # gets one more on top, which passes on the inner one's rewards (see sb3_drdt3.wrappers).
+        if not isinstance(env, VecRewardFeedback):
             env = VecRewardFeedback(env)
         return env
 
@@ -321,6 +323,14 @@ class DRDT3(BaseAlgorithm):
         :param tb_log_name: TensorBoard run name.
         :param reset_num_timesteps: start the step count at 0 (False: continue it).
         :param progress_bar: show a tqdm/rich progress bar.
+
+        A learning-rate schedule sees SB3's progress remaining, ``1 - num_timesteps / total`` before
+        each step, where ``total`` is this call's end (``total_timesteps``, plus the steps already
+        done when ``reset_num_timesteps=False``). So ``learn(a); learn(b, reset_num_timesteps=False)``
+        runs the schedule over ``a`` steps, then over the last ``b`` of ``a + b``: it equals
+        ``learn(a + b)`` only with a constant learning rate. Resuming a checkpoint saved at step ``a``
+        of ``learn(a + b)`` with ``learn(b, reset_num_timesteps=False)`` equals ``learn(a + b)``. The
+        warm-up counts gradient steps (``_n_updates``) and never restarts.
         """
         buffer = self._get_buffer()
         if (
@@ -341,6 +351,9 @@ class DRDT3(BaseAlgorithm):
         steps_at_start = self.num_timesteps
         while self.num_timesteps < total_timesteps:
             callback.on_rollout_start()
+            # The progress of this step (SB3's off-policy algorithms update it before training too):
+            # the first step of a continued learn() must not reuse the previous call's final value.
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             losses = self.train_step(buffer)
             self.num_timesteps += 1
             self._n_updates += 1

@@ -9,6 +9,13 @@ policy reads that attribute; everything else sees an ordinary array or dict.
 
 DRDT3 applies this wrapper itself (``_wrap_env``), to its own env and to the eval envs of
 ``EvalCallback``; use ``model.wrap_env(env)`` for an env you evaluate yourself.
+
+The tag must reach the policy, so the wrapper that tags has to be the outermost one: a wrapper on top
+that returns new observation arrays (``VecNormalize``, which copies them) drops it. When a chain
+already holds a ``VecRewardFeedback`` further in, ``model.wrap_env`` (and DRDT3's own wrapping) adds
+one more on the outside, which tags with the *inner* one's rewards: the env's rewards as they were
+before the outer wrappers changed them (``VecNormalize`` scales rewards), which is what the
+return-to-go needs.
 """
 
 from __future__ import annotations
@@ -53,6 +60,15 @@ def get_prev_rewards(obs: Any) -> np.ndarray | None:
     return getattr(obs, "prev_rewards", None)
 
 
+def inner_reward_feedback(venv: VecEnv) -> VecRewardFeedback | None:
+    """The outermost :class:`VecRewardFeedback` in ``venv``'s wrapper chain (``venv`` itself included), or None."""
+    while isinstance(venv, VecEnvWrapper):
+        if isinstance(venv, VecRewardFeedback):
+            return venv
+        venv = venv.venv
+    return None
+
+
 class VecRewardFeedback(VecEnvWrapper):
     """Attach the reward of the last step to every observation batch (see the module docstring).
 
@@ -60,17 +76,24 @@ class VecRewardFeedback(VecEnvWrapper):
     of that step. For envs whose episode just ended the observation is already the reset
     observation, and ``episode_start`` tells the policy to ignore the reward.
 
-    :param venv: the vectorised env to wrap. It must be the outermost wrapper: a wrapper applied
-        on top of it returns untagged observations.
+    :param venv: the vectorised env to wrap. This wrapper must be the outermost one (a wrapper applied
+        on top of it may return untagged observations). If ``venv`` already holds a
+        ``VecRewardFeedback`` further in, the tags carry that wrapper's rewards (the rewards before
+        any wrapper in between changed them), not the rewards ``venv`` returns.
     """
 
     def __init__(self, venv: VecEnv) -> None:
         super().__init__(venv)
+        self._source = inner_reward_feedback(venv)
+        self.last_rewards = np.zeros(self.num_envs)
 
     def reset(self) -> VecEnvObs:
         obs = self.venv.reset()
-        return tag_observation(obs, np.zeros(self.num_envs))
+        self.last_rewards = np.zeros(self.num_envs)
+        return tag_observation(obs, self.last_rewards)
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
-        return tag_observation(obs, rewards), rewards, dones, infos
+        source = rewards if self._source is None else self._source.last_rewards
+        self.last_rewards = np.asarray(source, dtype=np.float64).copy()
+        return tag_observation(obs, self.last_rewards), rewards, dones, infos
