@@ -7,7 +7,10 @@ return-conditioned policy asked for the best return must recover a*.
 
 from __future__ import annotations
 
+import json
+import math
 import os
+import zipfile
 
 import gymnasium as gym
 import numpy as np
@@ -23,10 +26,13 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_drdt3 import DRDT3, DT, DT3, VecRewardFeedback
 from sb3_drdt3.data import DatasetError
+from sb3_drdt3.nn import AttentionMambaBlock, AttentionTTTBlock, GPTBlock, MambaLayer, TTTLinear
+from sb3_drdt3.nn import diffusion as nn_diffusion
 
 EP_LEN = 10
 TINY = dict(embed_dim=32, n_heads=2, dropout=0.0)
@@ -38,14 +44,15 @@ def best_action(obs: np.ndarray) -> np.ndarray:
 
 
 class ToyTargetEnv(gym.Env):
-    """Observations uniform in [-1, 1]^2; reward 1 - |a - 0.8 s_0|; truncated after 10 steps."""
+    """Observations uniform in [-1, 1]^2; reward 1 - |a - 0.8 s_0|; truncated after ``ep_len`` (10) steps."""
 
     observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
     action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
 
-    def __init__(self) -> None:
+    def __init__(self, ep_len: int = EP_LEN) -> None:
         self._obs = np.zeros(2, np.float32)
         self._t = 0
+        self.ep_len = ep_len
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -57,7 +64,7 @@ class ToyTargetEnv(gym.Env):
         reward = 1.0 - float(np.abs(np.asarray(action).reshape(-1)[0] - best_action(self._obs)[0]))
         self._t += 1
         self._obs = self.np_random.uniform(-1, 1, 2).astype(np.float32)
-        return self._obs.copy(), reward, False, self._t >= EP_LEN, {}
+        return self._obs.copy(), reward, False, self._t >= self.ep_len, {}
 
 
 def toy_episodes(n_episodes: int = 80, seed: int = 0) -> list[dict]:
@@ -94,8 +101,9 @@ def episodes() -> list[dict]:
     return toy_episodes()
 
 
-def make_model(episodes, cls=DRDT3, n_envs: int = 1, **kwargs) -> DRDT3:
-    env = DummyVecEnv([ToyTargetEnv] * n_envs) if n_envs > 1 else ToyTargetEnv()
+def make_model(episodes, cls=DRDT3, n_envs: int = 1, env=None, **kwargs) -> DRDT3:
+    if env is None:
+        env = DummyVecEnv([ToyTargetEnv] * n_envs) if n_envs > 1 else ToyTargetEnv()
     policy_kwargs = {**TINY, **kwargs.pop("policy_kwargs", {})}
     defaults = dict(batch_size=64, context_len=4, warmup_steps=10, learning_rate=1e-3, seed=0, return_scale=10.0)
     defaults.update(kwargs)
@@ -117,8 +125,28 @@ def rollout_actions(model, n_steps: int = 25, seed: int = 3) -> np.ndarray:
     return np.array(out)
 
 
+def zip_data(path) -> dict:
+    """The ``data`` entry of an SB3 zip: the saved attributes (JSON, pickled objects base64-encoded)."""
+    with zipfile.ZipFile(path) as archive:
+        assert "policy.optimizer.pth" in archive.namelist()
+        return json.loads(archive.read("data"))
+
+
 def flat_params(model) -> th.Tensor:
     return th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+
+def randomise_weights(model, seed: int = 0) -> None:
+    """Every Linear and Embedding weight ~ N(0, 1 / fan_in): a network whose action depends visibly on
+    every input of the context (a few training steps leave the return and the history almost unused,
+    and the refiner's zero-initialised output layers ignore the coarse action), for tests of the
+    context plumbing."""
+    gen = th.Generator().manual_seed(seed)
+    with th.no_grad():
+        for module in model.policy.modules():
+            if isinstance(module, (th.nn.Linear, th.nn.Embedding)):
+                weight = module.weight
+                weight.copy_(th.randn(weight.shape, generator=gen) / math.sqrt(weight.shape[1]))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,12 +212,50 @@ def test_evaluate_policy_matches_a_hand_written_loop(episodes):
     np.testing.assert_allclose(sb3_returns, manual, rtol=1e-5)
 
 
-def test_evaluate_policy_with_four_envs(episodes):
-    model = make_model(episodes, n_envs=4)
-    model.learn(30)
+def hand_loop(model, env: gym.Env, seed: int, n_episodes: int) -> tuple[list[float], list[tuple]]:
+    """``n_episodes`` consecutive episodes of one env (reset with ``seed`` once), rewards fed by hand:
+    the returns, and the newest context entry (return-to-go, timestep, length) after every predict."""
+    obs, _ = env.reset(seed=seed)
+    returns, contexts = [], []
+    for _ in range(n_episodes):
+        state, start, reward, total, done = None, np.array([True]), np.zeros(1), 0.0, False
+        while not done:
+            action, state = model.predict(obs[None], state, start, deterministic=True, rewards=reward)
+            contexts.append((float(state.returns_to_go[0, -1]), int(state.timesteps[0, -1]), int(state.lengths[0])))
+            obs, r, term, trunc, _ = env.step(action[0])
+            total += r
+            reward, start, done = np.array([r]), np.array([False]), term or trunc
+        returns.append(total)
+        obs, _ = env.reset()
+    return returns, contexts
+
+
+def test_evaluate_policy_with_four_envs_of_different_episode_lengths(episodes):
+    """Four envs whose episodes end at different steps (3, 5, 7, 10), so envs reset mid-batch while
+    the others continue: each env's returns, and its context at every step, equal those of the same
+    env run alone by hand."""
+    lengths = (3, 5, 7, 10)
+    venv = DummyVecEnv([lambda n=n: ToyTargetEnv(ep_len=n) for n in lengths])
+    model = make_model(episodes, env=venv)
+    model.learn(5)
+    randomise_weights(model)
     assert model.get_env().num_envs == 4
-    returns, lengths = evaluate_policy(model, model.get_env(), n_eval_episodes=8, return_episode_rewards=True)
-    assert len(returns) == 8 and all(length == EP_LEN for length in lengths)
+    contexts: dict[int, list[tuple]] = {i: [] for i in range(4)}
+
+    def record(local_vars, _globals):  # evaluate_policy calls it per env and step, while the env counts
+        i, state = local_vars["i"], local_vars["states"]
+        contexts[i].append((float(state.returns_to_go[i, -1]), int(state.timesteps[i, -1]), int(state.lengths[i])))
+
+    model.get_env().seed(11)  # env i resets with seed 11 + i
+    returns, ep_lengths = evaluate_policy(
+        model, model.get_env(), n_eval_episodes=8, return_episode_rewards=True, callback=record
+    )
+    assert sorted(ep_lengths) == sorted(2 * lengths)
+    for i, n in enumerate(lengths):  # the episode length tells which env an episode came from
+        from_env = [r for r, length in zip(returns, ep_lengths) if length == n]
+        alone, alone_contexts = hand_loop(model, ToyTargetEnv(ep_len=n), seed=11 + i, n_episodes=2)
+        np.testing.assert_allclose(from_env, alone, rtol=0, atol=1e-5, err_msg=f"env {i} ({n}-step episodes)")
+        np.testing.assert_allclose(contexts[i], alone_contexts, rtol=0, atol=1e-5, err_msg=f"env {i} contexts")
 
 
 def test_raw_env_without_reward_feedback_gives_a_clear_error(episodes):
@@ -204,27 +270,43 @@ def test_raw_env_without_reward_feedback_gives_a_clear_error(episodes):
 
 
 def test_callbacks_eval_checkpoint_stop_custom_and_progress_bar(episodes, tmp_path):
-    calls = []
+    """EvalCallback (with a stop callback), CheckpointCallback, a custom callback and the progress bar
+    together; best_model.zip holds the weights of the evaluation that evaluations.npz says was best.
 
-    class Counter(BaseCallback):
+    The eval env adds a bonus to every reward, set before each evaluation (0, +5, -5 at steps 20, 40,
+    60), so the best evaluation is the middle one whatever the model does."""
+    calls, snapshots, bonus = [], {}, {"per_step": 0.0}
+
+    class BonusEnv(ToyTargetEnv):
+        def step(self, action):
+            obs, reward, terminated, truncated, info = super().step(action)
+            return obs, reward + bonus["per_step"], terminated, truncated, info
+
+    class CounterAndSnapshot(BaseCallback):  # runs before the EvalCallback of the same step
         def _on_step(self) -> bool:
             calls.append(self.num_timesteps)
+            if self.num_timesteps % 20 == 0:
+                snapshots[self.num_timesteps] = flat_params(self.model).clone()
+                bonus["per_step"] = {20: 0.0, 40: 5.0, 60: -5.0}[self.num_timesteps]
             return True
 
     model = make_model(episodes)
     stop = StopTrainingOnNoModelImprovement(max_no_improvement_evals=100, min_evals=1)
     eval_cb = EvalCallback(
-        ToyTargetEnv(), eval_freq=20, n_eval_episodes=2, best_model_save_path=str(tmp_path / "best"),
+        BonusEnv(), eval_freq=20, n_eval_episodes=2, best_model_save_path=str(tmp_path / "best"),
         log_path=str(tmp_path / "eval"), callback_after_eval=stop, verbose=0,
     )
     ckpt = CheckpointCallback(save_freq=30, save_path=str(tmp_path / "ckpt"), name_prefix="drdt3")
-    model.learn(60, callback=CallbackList([eval_cb, ckpt, Counter()]), progress_bar=True)
+    model.learn(60, callback=CallbackList([CounterAndSnapshot(), eval_cb, ckpt]), progress_bar=True)
     assert calls == list(range(1, 61))
-    assert os.path.exists(tmp_path / "best" / "best_model.zip")
     evaluations = np.load(tmp_path / "eval" / "evaluations.npz")
     assert list(evaluations["timesteps"]) == [20, 40, 60]
+    best_step = int(evaluations["timesteps"][np.argmax(evaluations["results"].mean(axis=1))])
+    assert best_step == 40
     assert sorted(os.listdir(tmp_path / "ckpt")) == ["drdt3_30_steps.zip", "drdt3_60_steps.zip"]
     best = DRDT3.load(tmp_path / "best" / "best_model.zip")
+    th.testing.assert_close(flat_params(best), snapshots[best_step], rtol=0, atol=0)
+    assert not th.equal(snapshots[20], snapshots[40]) and not th.equal(snapshots[60], snapshots[40])
     assert best.predict(np.zeros(2, np.float32))[0].shape == (1,)
 
 
@@ -243,29 +325,74 @@ def test_save_load_round_trip_gives_identical_actions(episodes, tmp_path):
     model.learn(40)
     before = rollout_actions(model)
     model.save(tmp_path / "m")
-    import zipfile
-
-    with zipfile.ZipFile(tmp_path / "m.zip") as archive:
-        size = sum(info.file_size for info in archive.infolist())
-        assert "policy.optimizer.pth" in archive.namelist()
-    assert size < 2_000_000  # no dataset inside
+    data = zip_data(tmp_path / "m.zip")
+    # Neither the loaded buffer nor the episode list is in the zip (SB3 would pickle them into "data").
+    assert "_buffer" not in data and "dataset" not in data
+    # A dataset named by id or path is kept (to resume with the same data), still without its buffer.
+    named = DRDT3("MlpSeqPolicy", ToyTargetEnv(), dataset="local/toy/any-v0", policy_kwargs=TINY)
+    named._buffer = model._get_buffer()
+    named.save(tmp_path / "named")
+    data = zip_data(tmp_path / "named.zip")
+    assert data["dataset"] == "local/toy/any-v0" and "_buffer" not in data
     loaded = DRDT3.load(tmp_path / "m")  # no env, no dataset
     np.testing.assert_array_equal(rollout_actions(loaded), before)
     assert loaded.target_return == model.target_return
     th.testing.assert_close(loaded.policy.obs_mean, model.policy.obs_mean)
 
 
+class RecordLearningRate(BaseCallback):
+    """The learning rate of every gradient step, by step number (1-based)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.rates: dict[int, float] = {}
+
+    def _on_step(self) -> bool:
+        self.rates[self.num_timesteps] = float(self.locals["losses"]["learning_rate"])
+        return True
+
+
+def expected_rate(step: int, total: int, warmup: int, start: float = 1e-3, end: float = 1e-4) -> float:
+    """Step ``step`` (1-based) of a call ending at ``total``: linear decay in SB3's progress remaining
+    ``1 - (step - 1) / total`` (the steps done before it), times the linear warm-up ``step / warmup``."""
+    progress = 1.0 - (step - 1) / total
+    return (start + (1.0 - progress) * (end - start)) * min(1.0, step / warmup)
+
+
 def test_resume_after_load_continues_exactly(episodes, tmp_path):
-    """N steps + save/load + N steps == 2N steps straight, dropout and diffusion noise included."""
-    straight = make_model(episodes, policy_kwargs=dict(dropout=0.1))
-    straight.learn(40)
-    resumed = make_model(episodes, policy_kwargs=dict(dropout=0.1))
-    resumed.learn(20)
-    resumed.save(tmp_path / "half")
-    resumed = DRDT3.load(tmp_path / "half", env=ToyTargetEnv(), dataset=episodes)
-    resumed.learn(20, reset_num_timesteps=False)
+    """A 40-step run with a decaying learning rate and a 30-step warm-up, checkpointed at step 20;
+    the checkpoint loaded and trained for the last 20 steps == the 40 steps straight (dropout and
+    diffusion noise included), and the resumed steps use the straight run's learning rates."""
+    kwargs = dict(policy_kwargs=dict(dropout=0.1), learning_rate=LinearSchedule(1e-3, 1e-4, 1.0), warmup_steps=30)
+    straight = make_model(episodes, **kwargs)
+    straight_rates = RecordLearningRate()
+    checkpoint = CheckpointCallback(save_freq=20, save_path=str(tmp_path), name_prefix="run")
+    straight.learn(40, callback=[straight_rates, checkpoint])
+    resumed = DRDT3.load(tmp_path / "run_20_steps.zip", env=ToyTargetEnv(), dataset=episodes)
+    assert resumed.num_timesteps == 20
+    resumed_rates = RecordLearningRate()
+    resumed.learn(20, reset_num_timesteps=False, callback=resumed_rates)
     assert resumed.num_timesteps == 40
     th.testing.assert_close(flat_params(resumed), flat_params(straight), rtol=0, atol=1e-6)
+    expected = {n: expected_rate(n, 40, 30) for n in range(1, 41)}
+    assert straight_rates.rates == pytest.approx(expected, rel=1e-9)
+    assert resumed_rates.rates == pytest.approx({n: expected[n] for n in range(21, 41)}, rel=1e-9)
+
+
+def test_learning_rate_schedule_over_two_learn_calls(episodes):
+    """SB3's progress semantics: ``learn(20); learn(20, reset_num_timesteps=False)`` runs the schedule
+    over the first call's 20 steps, then over steps 21-40 of 40, so it differs from ``learn(40)`` in
+    the first 20 steps only; the warm-up counts gradient steps across both calls."""
+    model = make_model(episodes, learning_rate=LinearSchedule(1e-3, 1e-4, 1.0), warmup_steps=30)
+    rates = RecordLearningRate()
+    model.learn(20, callback=rates)
+    model.learn(20, reset_num_timesteps=False, callback=rates)
+    expected = {n: expected_rate(n, 20 if n <= 20 else 40, 30) for n in range(1, 41)}
+    assert rates.rates == pytest.approx(expected, rel=1e-9)
+    # A new call with reset_num_timesteps=True restarts the schedule (not the warm-up, which is over).
+    fresh = RecordLearningRate()
+    model.learn(10, callback=fresh)
+    assert fresh.rates == pytest.approx({n: expected_rate(n, 10, 1) for n in range(1, 11)}, rel=1e-9)
 
 
 def test_learn_twice_continues(episodes):
@@ -317,27 +444,46 @@ def test_compiled_policy_acts_like_the_eager_one(episodes):
     np.testing.assert_allclose(compiled, eager, atol=1e-5, rtol=0)
 
 
+def predict_sequence(model, obs: np.ndarray, rewards: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Deterministic actions ``(T, n_envs)`` of a predict loop over ``obs (T, n_envs, 2)``, ``rewards
+    (T, n_envs)`` (the previous step's) and ``starts (T, n_envs)``."""
+    out, state = [], None
+    for t in range(len(obs)):
+        action, state = model.predict(obs[t], state, starts[t], deterministic=True, rewards=rewards[t])
+        out.append(action[:, 0])
+    return np.array(out)
+
+
 def test_context_isolation_between_envs(episodes):
-    """Env 1 resets mid-episode; env 0's actions equal those of env 0 run alone."""
+    """Env 1 starts a new episode at step 5 while env 0 continues: each env acts as when run alone
+    (env 1 after its reset as a fresh run from step 5). Controls show the check could fail: each
+    env's actions depend on its own history and rewards, so leaking them across envs would show."""
     model = make_model(episodes)
-    model.learn(30)
+    model.learn(5)
+    randomise_weights(model)
     rng = np.random.default_rng(0)
-    obs0 = rng.uniform(-1, 1, (12, 2)).astype(np.float32)
-    obs1 = rng.uniform(-1, 1, (12, 2)).astype(np.float32)
+    obs = rng.uniform(-1, 1, (12, 2, 2)).astype(np.float32)  # (T, env, obs_dim)
     rew = rng.uniform(0, 1, (12, 2))
     starts = np.zeros((12, 2), bool)
     starts[0] = True
     starts[5, 1] = True  # env 1 starts a new episode at step 5
-    alone, state = [], None
-    for t in range(12):
-        a, state = model.predict(obs0[t : t + 1], state, starts[t, :1], deterministic=True, rewards=rew[t, :1])
-        alone.append(a[0])
-    together, state = [], None
-    for t in range(12):
-        obs = np.stack([obs0[t], obs1[t]])
-        a, state = model.predict(obs, state, starts[t], deterministic=True, rewards=rew[t])
-        together.append(a[0])
-    np.testing.assert_allclose(np.array(together), np.array(alone), atol=1e-6)
+    together = predict_sequence(model, obs, rew, starts)
+    for env in (0, 1):
+        alone = predict_sequence(model, obs[:, env : env + 1], rew[:, env : env + 1], starts[:, env : env + 1])
+        np.testing.assert_allclose(together[:, env], alone[:, 0], rtol=0, atol=1e-6, err_msg=f"env {env}")
+    fresh_at_5 = predict_sequence(model, obs[5:, 1:], rew[5:, 1:], starts[5:, 1:] | (np.arange(7) == 0)[:, None])
+    np.testing.assert_allclose(together[5:, 1], fresh_at_5[:, 0], rtol=0, atol=1e-6)
+    # Controls. History matters: every step after the first differs from acting on a fresh context.
+    every_step_fresh = predict_sequence(model, obs[:, :1], rew[:, :1], np.ones((12, 1), bool))
+    assert np.abs(every_step_fresh[1:, 0] - together[1:, 0]).min() > 1e-4
+    # Env 1's rewards move env 1's later actions and leave env 0's alone.
+    other = rew.copy()
+    other[1:, 1] += 2.0
+    changed = predict_sequence(model, obs, other, starts)
+    np.testing.assert_allclose(changed[:, 0], together[:, 0], rtol=0, atol=1e-6)
+    assert np.abs(changed[1:5, 1] - together[1:5, 1]).max() > 1e-3
+    assert np.abs(changed[6:, 1] - together[6:, 1]).max() > 1e-3
+    np.testing.assert_allclose(changed[5, 1], together[5, 1], rtol=0, atol=1e-6)  # the reward fed at a reset is ignored
 
 
 def test_context_follows_the_return_to_go_rule(episodes):
@@ -353,27 +499,123 @@ def test_context_follows_the_return_to_go_rule(episodes):
     assert state.lengths[0] == 1 and state.returns_to_go[0, -1] == 9.0 and state.timesteps[0, -1] == 0
 
 
-@pytest.mark.parametrize(
-    "cls,kwargs",
-    [
-        (DT3, {}),
-        (DT, {}),
-        (DRDT3, dict(policy_kwargs=dict(sequence_model="gpt"))),
-        (DRDT3, dict(policy_kwargs=dict(sequence_model="attention_mamba"))),
-        (DRDT3, dict(policy_kwargs=dict(ttt_inner="wx"))),
-        (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(mlp="plain")))),
-        (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(conditioning="in_context")))),
-        (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(mlp="plain", conditioning="in_context")))),
-        (DRDT3, dict(dt3_loss=None)),
-        (DRDT3, dict(dt3_loss="l2")),
-        (DRDT3, dict(n_diffusion_steps=3)),
-    ],
-)
-def test_presets_and_ablations_build_and_train(episodes, tmp_path, cls, kwargs):
+def scaled_actions(model, actions: np.ndarray) -> np.ndarray:
+    """Env-bounds actions -> [-1, 1] (written out here: low -> -1, high -> +1, linear), clipped."""
+    low, high = model.action_space.low, model.action_space.high
+    return np.clip(2.0 * (actions - low) / (high - low) - 1.0, -1.0, 1.0).astype(np.float32)
+
+
+def one_train_step(model) -> tuple[dict[str, float], float | None]:
+    """One ``train_step``: its logged losses, and the DT3 term computed here from the step's batch and
+    the coarse actions of the weights before the step: the L1 or L2 error over real positions, per
+    action dimension averaged (``dt3_loss_reduction="mean"``) or summed (``"sum"``)."""
+    buffer = model._get_buffer()
+    sample, seen = buffer.sample, {}
+
+    def recording_sample(*args, **kwargs):
+        batch = sample(*args, **kwargs)
+        inputs = (batch.states, scaled_actions(model, batch.actions), batch.returns_to_go, batch.timesteps, batch.mask)
+        with th.no_grad():
+            seen["coarse"] = model.policy.coarse_actions(*(th.as_tensor(x) for x in inputs)).double().numpy()
+        seen["batch"] = batch
+        return batch
+
+    buffer.sample = recording_sample
+    try:
+        losses = {key: float(value) for key, value in model.train_step(buffer).items()}
+    finally:
+        del buffer.sample
+    if model.dt3_loss is None:
+        return losses, None
+    batch, coarse = seen["batch"], seen["coarse"]
+    diff = coarse - scaled_actions(model, batch.actions)
+    error = np.abs(diff) if model.dt3_loss == "l1" else diff**2
+    total, n_real = (error * batch.mask[..., None]).sum(), batch.mask.sum()
+    reduction = getattr(model, "dt3_loss_reduction", "mean")
+    return losses, float(total / n_real if reduction == "sum" else total / (n_real * error.shape[-1]))
+
+
+def check_loss_composition(model) -> None:
+    """logged loss == diffusion loss + zeta x DT3 term (DRDT3), == DT3 term (no refiner); no DT3 term
+    with dt3_loss=None."""
+    losses, dt3 = one_train_step(model)
+    if dt3 is None:
+        assert "dt3_loss" not in losses
+    else:
+        assert losses["dt3_loss"] == pytest.approx(dt3, rel=1e-5, abs=1e-7)
+    if model.policy.refiner is None:
+        assert "diffusion_loss" not in losses
+        assert losses["loss"] == pytest.approx(dt3, rel=1e-5, abs=1e-7)
+    else:
+        expected = losses["diffusion_loss"] + (0.0 if dt3 is None else model.dt3_loss_coef * dt3)
+        assert losses["loss"] == pytest.approx(expected, rel=1e-5, abs=1e-7)
+
+
+def sampler_steps(model) -> int:
+    """How many times one predict call runs the refiner's noise approximator (N for DRDT3, 0 without)."""
+    refiner = model.policy.refiner
+    if refiner is None:
+        return 0
+    calls = []
+    denoise = refiner.model.denoise
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return denoise(*args, **kwargs)
+
+    refiner.model.denoise = counting
+    try:
+        model.predict(np.zeros((1, 2), np.float32), None, np.array([True]), deterministic=True)
+    finally:
+        del refiner.model.denoise
+    return len(calls)
+
+
+# (class, kwargs, expected: sequence block, TTT inner model, refiner MLP and block, N, DT3 loss)
+GATED, PLAIN = nn_diffusion.GatedMLP, nn_diffusion.PlainMLP
+ADALN, IN_CONTEXT = nn_diffusion.AdaLNBlock, nn_diffusion.PreNormBlock
+ABLATIONS = [
+    (DT3, {}, (AttentionTTTBlock, "ln_residual", None, None, 0, "l1")),
+    (DT, {}, (GPTBlock, None, None, None, 0, "l2")),
+    (DRDT3, dict(policy_kwargs=dict(sequence_model="gpt")), (GPTBlock, None, GATED, ADALN, 5, "l1")),
+    (DRDT3, dict(policy_kwargs=dict(sequence_model="attention_mamba")), (AttentionMambaBlock, None, GATED, ADALN, 5, "l1")),
+    (DRDT3, dict(policy_kwargs=dict(ttt_inner="wx")), (AttentionTTTBlock, "wx", GATED, ADALN, 5, "l1")),
+    (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(mlp="plain"))), (AttentionTTTBlock, "ln_residual", PLAIN, ADALN, 5, "l1")),
+    (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(conditioning="in_context"))),
+     (AttentionTTTBlock, "ln_residual", GATED, IN_CONTEXT, 5, "l1")),
+    (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(mlp="plain", conditioning="in_context"))),
+     (AttentionTTTBlock, "ln_residual", PLAIN, IN_CONTEXT, 5, "l1")),
+    (DRDT3, dict(dt3_loss=None), (AttentionTTTBlock, "ln_residual", GATED, ADALN, 5, None)),
+    (DRDT3, dict(dt3_loss="l2"), (AttentionTTTBlock, "ln_residual", GATED, ADALN, 5, "l2")),
+    (DRDT3, dict(n_diffusion_steps=3), (AttentionTTTBlock, "ln_residual", GATED, ADALN, 3, "l1")),
+]
+
+
+@pytest.mark.parametrize("cls,kwargs,expected", ABLATIONS)
+def test_presets_and_ablations_build_and_train(episodes, tmp_path, cls, kwargs, expected):
+    """Each preset / ablation builds its variant (module types, N, DT3 loss), its loss is composed as
+    it says, it trains, acts in bounds and survives save/load."""
+    block, inner, mlp, refiner_block, n_steps, dt3_loss = expected
     model = make_model(episodes, cls=cls, **kwargs)
+    blocks = list(model.policy.dt3.blocks)
+    assert blocks and all(type(b) is block for b in blocks)
+    if block is AttentionTTTBlock:
+        assert all(isinstance(b.ttt, TTTLinear) and b.ttt.inner == inner for b in blocks)
+        assert all(hasattr(b.ttt, "ttt_norm_weight") == (inner == "ln_residual") for b in blocks)
+    if block is AttentionMambaBlock:
+        assert all(isinstance(b.mamba, MambaLayer) for b in blocks)
+    refiner = model.policy.refiner
+    if mlp is None:
+        assert refiner is None
+    else:
+        assert refiner.n_steps == n_steps and len(refiner.betas) == n_steps
+        assert all(type(b) is refiner_block and type(b.mlp) is mlp for b in refiner.model.blocks)
+    assert model.dt3_loss == dt3_loss
     before = flat_params(model).clone()
     model.learn(5)
     assert not th.equal(before, flat_params(model))
+    check_loss_composition(model)
+    assert sampler_steps(model) == n_steps
     actions = rollout_actions(model, n_steps=3)
     assert actions.shape == (3, 1) and np.all(np.abs(actions) <= 1)
     model.save(tmp_path / "m")
