@@ -7,6 +7,7 @@ return-conditioned policy asked for the best return must recover a*.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -622,6 +623,39 @@ def test_presets_and_ablations_build_and_train(episodes, tmp_path, cls, kwargs, 
     np.testing.assert_array_equal(rollout_actions(cls.load(tmp_path / "m"), n_steps=3), actions)
 
 
+class TwoActionEnv(ToyTargetEnv):
+    """The toy env with a second action dimension and asymmetric bounds (the reward reads a_0)."""
+
+    action_space = spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([1.0, 4.0], np.float32))
+
+
+def two_action_episodes(n_episodes: int = 20, seed: int = 0) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    low, high = TwoActionEnv.action_space.low, TwoActionEnv.action_space.high
+    return [
+        dict(observations=rng.uniform(-1, 1, (EP_LEN + 1, 2)).astype(np.float32),
+             actions=rng.uniform(low, high, (EP_LEN, 2)).astype(np.float32),
+             rewards=rng.normal(size=EP_LEN).astype(np.float32))
+        for _ in range(n_episodes)
+    ]
+
+
+# The DT3-loss reductions this DRDT3 offers (None: no such argument, the per-dimension mean).
+REDUCTIONS = ["mean", "sum"] if "dt3_loss_reduction" in inspect.signature(DRDT3.__init__).parameters else [None]
+
+
+@pytest.mark.parametrize("reduction", REDUCTIONS)
+@pytest.mark.parametrize("cls,dt3_loss,zeta", [(DRDT3, "l1", 0.0), (DRDT3, "l1", 0.5), (DRDT3, "l2", 1.0), (DT3, "l1", 0.5)])
+def test_dt3_loss_weight_and_reduction_over_two_action_dims(cls, dt3_loss, zeta, reduction):
+    """zeta (dt3_loss_coef) weighs the DT3 term of DRDT3's loss (not DT3's, its only term), and the
+    term reduces over a 2-D action with asymmetric bounds as the model's reduction says."""
+    extra = {} if reduction is None else {"dt3_loss_reduction": reduction}
+    model = make_model(two_action_episodes(), cls=cls, env=TwoActionEnv(), dt3_loss=dt3_loss, dt3_loss_coef=zeta, **extra)
+    model.learn(3)
+    assert model.dt3_loss_coef == zeta
+    check_loss_composition(model)
+
+
 def test_presets_are_what_they_say(episodes):
     dt, dt3, drdt3 = make_model(episodes, cls=DT), make_model(episodes, cls=DT3), make_model(episodes)
     assert dt.policy.refiner is None and dt.policy.sequence_model == "gpt" and dt.dt3_loss == "l2"
@@ -635,6 +669,25 @@ def test_default_target_return_is_the_paper_rule(episodes):
     best = max(ep["rewards"].sum() for ep in episodes)
     assert model.target_return == pytest.approx(1.5 * best)
     assert float(model.policy.target_return) == pytest.approx(1.5 * best)
+
+
+def test_default_target_return_when_the_best_return_is_negative():
+    """The paper's rule for negative returns: target = best dataset return / eta (still above the best)."""
+    rng = np.random.default_rng(0)
+    episodes = [
+        dict(observations=rng.uniform(-1, 1, (EP_LEN + 1, 2)).astype(np.float32),
+             actions=rng.uniform(-1, 1, (EP_LEN, 1)).astype(np.float32),
+             rewards=-rng.uniform(0.1, 1.0, EP_LEN).astype(np.float32))
+        for _ in range(6)
+    ]
+    best = max(float(np.sum(ep["rewards"], dtype=np.float64)) for ep in episodes)
+    assert best < 0
+    model = make_model(episodes, rtg_scale_factor=1.5)
+    model.learn(1)
+    assert model.target_return == pytest.approx(best / 1.5, rel=1e-6) and model.target_return > best
+    assert float(model.policy.target_return) == pytest.approx(best / 1.5, rel=1e-6)
+    _, state = model.predict(np.zeros((1, 2), np.float32), None, np.array([True]))
+    assert state.returns_to_go[0, -1] == pytest.approx(best / 1.5, rel=1e-6)
 
 
 def test_bad_input_errors(episodes):
