@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
+import pathlib
+import shutil
+import threading
+import uuid
 import warnings
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -13,6 +20,7 @@ from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 from minari.data_collector import EpisodeBuffer
 from minari.dataset.minari_dataset import parse_dataset_id
+from minari.namespace import create_namespace, list_local_namespaces
 from minari.storage.datasets_root_dir import get_dataset_path
 
 from sb3_drdt3.data.errors import DatasetError
@@ -59,14 +67,69 @@ def not_found_error(dataset_id: str) -> DatasetError:
 
 
 def load_minari(dataset_id: str) -> minari.MinariDataset:
-    """``minari.load_dataset`` with a :class:`DatasetError` naming the fix when the id is not local."""
+    """``minari.load_dataset`` with a :class:`DatasetError` naming the fix when the id is not local
+    or its files are damaged (see :func:`open_minari`)."""
     if not dataset_exists(dataset_id):
         raise not_found_error(dataset_id)
-    return minari.load_dataset(dataset_id)
+    return open_minari(os.path.join(minari_root(), dataset_id, "data"), dataset_id)
+
+
+def _damaged(what: str, dataset_id: str | None, problem: str) -> DatasetError:
+    label = f"Minari dataset {dataset_id!r}" if dataset_id else "The Minari dataset"
+    if dataset_id:
+        fix = (
+            f"Rebuild it (e.g. collect_dataset(..., {dataset_id!r}, ..., overwrite=True)), or delete it with "
+            f"minari.delete_dataset({dataset_id!r}) (or download it again where there is network access)."
+        )
+    else:
+        fix = "Rebuild it, or delete its folder."
+    return DatasetError(f"{label}: {what} {problem}. The dataset is damaged or incomplete. {fix}")
+
+
+def open_minari(data_path: str | os.PathLike, dataset_id: str | None = None) -> minari.MinariDataset:
+    """``minari.MinariDataset(data_path)`` with a :class:`DatasetError` naming the damaged file.
+
+    Checks what Minari would otherwise fail on with a raw error: a missing or invalid
+    ``metadata.json`` (not JSON, or without ``dataset_id`` / ``data_format``) and, for HDF5
+    datasets, a missing ``main_data.hdf5``.
+
+    :param data_path: the dataset's ``data/`` folder.
+    :param dataset_id: the id, for messages (default: read from the metadata when possible).
+    """
+    data_path = pathlib.Path(data_path)
+    if dataset_id is None:  # a folder of the local store: its place is its id
+        with contextlib.suppress(ValueError):
+            dataset_id = data_path.resolve().parent.relative_to(pathlib.Path(minari_root()).resolve()).as_posix()
+    metadata_path = data_path / "metadata.json"
+    if not metadata_path.is_file():
+        raise _damaged(f"{str(metadata_path)!r}", dataset_id, "is missing")
+    try:
+        metadata = json.loads(metadata_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise _damaged(f"{str(metadata_path)!r}", dataset_id, f"is not valid JSON ({error})") from error
+    if not isinstance(metadata, dict):
+        raise _damaged(f"{str(metadata_path)!r}", dataset_id, "does not hold a JSON object")
+    missing = [key for key in ("dataset_id", "data_format", "total_episodes", "total_steps") if key not in metadata]
+    if missing:
+        raise _damaged(f"{str(metadata_path)!r}", dataset_id, f"lacks the key(s) {missing}")
+    if metadata["data_format"] == "hdf5" and not (data_path / "main_data.hdf5").is_file():
+        raise _damaged(f"{str(data_path / 'main_data.hdf5')!r}", dataset_id, "is missing")
+    try:
+        return minari.MinariDataset(data_path)
+    except DatasetError:
+        raise
+    except Exception as error:  # noqa: BLE001 - Minari's own checks raise assorted types
+        raise _damaged(f"{str(data_path)!r}", dataset_id, f"cannot be opened ({type(error).__name__}: {error})") from error
+
+
+def damaged_dataset_error(dataset: minari.MinariDataset, file: str, error: BaseException) -> DatasetError:
+    """The error for a Minari dataset whose data file fails while being read."""
+    return _damaged(f"{file!r}", dataset.id, f"cannot be read ({type(error).__name__}: {error})")
 
 
 def check_new_dataset_id(dataset_id: str, overwrite: bool) -> None:
-    """Validate a dataset id to be created; delete an existing one when ``overwrite``."""
+    """Validate a dataset id to be created (an existing one is only replaced, when ``overwrite``, by
+    :func:`build_staged` once the new one is complete)."""
     if not isinstance(dataset_id, str):
         raise DatasetError(f"dataset_id must be a str like 'my-namespace/env/name-v0', got {dataset_id!r}.")
     try:
@@ -79,9 +142,7 @@ def check_new_dataset_id(dataset_id: str, overwrite: bool) -> None:
             "e.g. 'd4rl-local/hopper/medium-v0'."
         )
     if dataset_exists(dataset_id):
-        if overwrite:
-            minari.delete_dataset(dataset_id)
-        else:
+        if not overwrite:
             raise DatasetError(
                 f"A Minari dataset {dataset_id!r} already exists in {minari_root()!r}. Pick another id, delete it "
                 f"with minari.delete_dataset({dataset_id!r}), or pass overwrite=True."
@@ -124,6 +185,88 @@ def check_ref_scores(ref_min_score: float | None, ref_max_score: float | None) -
         )
 
 
+#: Hidden folder of the local Minari store where datasets are built (Minari lists no hidden folder).
+STAGING_DIR = ".sb3_drdt3-staging"
+_BUILD_LOCK = threading.Lock()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_staging(staging: pathlib.Path) -> None:
+    """Delete the build folders of processes that no longer run (killed builds)."""
+    if not staging.is_dir():
+        return
+    for entry in staging.iterdir():
+        pid = entry.name.split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def build_staged(dataset_id: str, build: Callable[[], Any], overwrite: bool = False) -> minari.MinariDataset:
+    """Run ``build()``, which writes the Minari dataset ``dataset_id``, out of sight; then move it in.
+
+    While ``build`` runs, Minari's store (``MINARI_DATASETS_PATH``) points at a private folder inside
+    the hidden ``<store>/.sb3_drdt3-staging/``, so everything Minari writes for ``dataset_id``
+    (episodes, metadata, reference scores) lands there. Once ``build`` returns, the complete
+    dataset folder is renamed into the store (atomic on one file system): an interrupted or failing
+    build leaves nothing listed, and the same id can be built again without ``overwrite``. With
+    ``overwrite`` an existing dataset is replaced only then. Folders of killed builds are deleted
+    by the next build. Changing the environment variable is process-wide: do not use Minari from
+    other threads during a build (builds themselves are serialised).
+
+    :param dataset_id: the id ``build`` writes.
+    :param build: writes the dataset through Minari's API, using ``dataset_id``.
+    :param overwrite: replace an existing dataset with this id.
+    :return: the new dataset, opened at its final place.
+    """
+    check_new_dataset_id(dataset_id, overwrite)
+    root = pathlib.Path(minari_root())
+    staging = root / STAGING_DIR
+    with _BUILD_LOCK:
+        _remove_stale_staging(staging)
+        stage = staging / f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
+        stage.mkdir(parents=True)
+        try:
+            previous = os.environ.get("MINARI_DATASETS_PATH")
+            os.environ["MINARI_DATASETS_PATH"] = str(stage)
+            try:
+                build()
+            finally:
+                if previous is None:
+                    os.environ.pop("MINARI_DATASETS_PATH", None)
+                else:
+                    os.environ["MINARI_DATASETS_PATH"] = previous
+            built = stage / dataset_id
+            if not (built / "data" / "metadata.json").is_file():
+                raise DatasetError(f"Building {dataset_id!r} wrote no Minari dataset (nothing in {str(built)!r}).")
+            namespace = parse_dataset_id(dataset_id)[0]
+            if namespace is not None and namespace not in list_local_namespaces():
+                create_namespace(namespace)
+            final = root / dataset_id
+            final.parent.mkdir(parents=True, exist_ok=True)
+            if final.exists():
+                if not overwrite:
+                    raise DatasetError(
+                        f"A Minari dataset {dataset_id!r} appeared in {str(root)!r} while this one was built. "
+                        "Pick another id, or pass overwrite=True."
+                    )
+                os.rename(final, stage / "replaced")
+            os.rename(built, final)
+        finally:
+            shutil.rmtree(stage, ignore_errors=True)
+            with contextlib.suppress(OSError):
+                staging.rmdir()  # only when empty
+    return open_minari(final / "data", dataset_id)
+
+
 def write_dataset(
     dataset_id: str,
     episodes: list[EpisodeBuffer],
@@ -136,35 +279,43 @@ def write_dataset(
     ref_max_score: float | None = None,
     description: str | None = None,
     extra_metadata: dict[str, Any] | None = None,
+    overwrite: bool = False,
     **minari_kwargs: Any,
 ) -> minari.MinariDataset:
-    """Write whole-array episode buffers to a new local Minari dataset.
+    """Write whole-array episode buffers to a new local Minari dataset, all or nothing.
 
-    Reference scores are written to the metadata directly (never estimated by Minari).
-    Minari's warnings about optional metadata left as None are silenced.
+    Reference scores are written to the metadata directly (never estimated by Minari), before the
+    dataset is moved into the store (:func:`build_staged`): an interrupted write leaves nothing
+    listed, never a dataset without its episodes or scores. Minari's warnings about optional
+    metadata left as None are silenced.
+
+    :param overwrite: replace an existing dataset with this id (once the new one is complete).
     """
     if not episodes:
         raise DatasetError(f"No episodes to write to {dataset_id!r}: there must be at least one step.")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=_MINARI_NOISE)
-        warnings.filterwarnings("ignore", message="env_spec is None")
-        dataset = minari.create_dataset_from_buffers(
-            dataset_id,
-            episodes,
-            env=env,
-            eval_env=eval_env,
-            observation_space=observation_space,
-            action_space=action_space,
-            description=description,
-            **minari_kwargs,
-        )
-    metadata: dict[str, Any] = dict(extra_metadata or {})
-    if ref_min_score is not None and ref_max_score is not None:
-        metadata["ref_min_score"] = float(ref_min_score)
-        metadata["ref_max_score"] = float(ref_max_score)
-    if metadata:
-        dataset.storage.update_metadata(metadata)
-    return dataset
+
+    def build() -> None:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_MINARI_NOISE)
+            warnings.filterwarnings("ignore", message="env_spec is None")
+            dataset = minari.create_dataset_from_buffers(
+                dataset_id,
+                episodes,
+                env=env,
+                eval_env=eval_env,
+                observation_space=observation_space,
+                action_space=action_space,
+                description=description,
+                **minari_kwargs,
+            )
+        metadata: dict[str, Any] = dict(extra_metadata or {})
+        if ref_min_score is not None and ref_max_score is not None:
+            metadata["ref_min_score"] = float(ref_min_score)
+            metadata["ref_max_score"] = float(ref_max_score)
+        if metadata:
+            dataset.storage.update_metadata(metadata)
+
+    return build_staged(dataset_id, build, overwrite=overwrite)
 
 
 def split_flat_episodes(

@@ -4,6 +4,11 @@ Everything is written with ``minari.create_dataset_from_buffers`` from whole-arr
 ``minari.data_collector.EpisodeBuffer`` objects, which does not need jax (``minari.DataCollector`` and
 ``EpisodeBuffer.add_step_data`` do).
 
+Every build is all or nothing: the dataset is written into a hidden staging folder of the local
+store and moved into place once complete (:func:`sb3_drdt3.data._minari.build_staged`), so an
+interrupted build leaves nothing that Minari lists, and ``overwrite=True`` replaces an existing
+dataset only when the new one is complete.
+
 Reference scores: pass both ``ref_min_score`` and ``ref_max_score`` or neither. They are written to
 the dataset metadata as given; Minari is never asked to estimate them (it would otherwise silently run
 100 random-policy episodes for a missing ``ref_min_score``, or drop a lone ``ref_min_score``).
@@ -28,6 +33,7 @@ from minari.dataset.minari_dataset import parse_dataset_id
 from minari.namespace import create_namespace, list_local_namespaces
 
 from sb3_drdt3.data._minari import (
+    build_staged,
     check_new_dataset_id,
     check_ref_scores,
     env_specs,
@@ -111,7 +117,7 @@ def collect_dataset(
     :param ref_max_score: reference expert return
     :param description: dataset description
     :param eval_env: environment to store as the evaluation env (None: the collection env)
-    :param overwrite: delete an existing dataset with this id first
+    :param overwrite: replace an existing dataset with this id (once the new one is complete)
     :param algorithm_name: name of the behaviour policy's algorithm, stored in the metadata
     :param verbose: 1 prints progress (steps, episodes, mean return) every 10% of ``n_steps``
     :param minari_kwargs: other ``minari.create_dataset_from_buffers`` metadata (``author``, ``code_permalink``...)
@@ -198,6 +204,7 @@ def collect_dataset(
         ref_max_score=ref_max_score,
         description=description,
         algorithm_name=algorithm_name,
+        overwrite=overwrite,
         **minari_kwargs,
     )
 
@@ -341,7 +348,7 @@ def replay_buffer_to_minari(
     :param ref_max_score: reference expert return
     :param description: dataset description
     :param eval_env: evaluation environment to store
-    :param overwrite: delete an existing dataset with this id first
+    :param overwrite: replace an existing dataset with this id (once the new one is complete)
     :param algorithm_name: algorithm that filled the buffer
     :param minari_kwargs: other ``minari.create_dataset_from_buffers`` metadata
     :return: the written dataset
@@ -405,6 +412,7 @@ def replay_buffer_to_minari(
         ref_max_score=ref_max_score,
         description=description,
         algorithm_name=algorithm_name,
+        overwrite=overwrite,
         **minari_kwargs,
     )
 
@@ -447,7 +455,7 @@ def concatenate_datasets(
     :param ref_min_score: override the first dataset's reference random-policy return (both or neither)
     :param ref_max_score: override the first dataset's reference expert return
     :param description: description of the new dataset
-    :param overwrite: delete an existing dataset with this id first
+    :param overwrite: replace an existing dataset with this id (once the new one is complete)
     :return: the new dataset, with metadata ``combined_datasets`` listing the sources
     """
     check_ref_scores(ref_min_score, ref_max_score)
@@ -481,16 +489,6 @@ def concatenate_datasets(
         metadata = first.storage.metadata
         ref_min_score, ref_max_score = metadata.get("ref_min_score"), metadata.get("ref_max_score")
     check_new_dataset_id(new_dataset_id, overwrite)
-    namespace = parse_dataset_id(new_dataset_id)[0]
-    if namespace is not None and namespace not in list_local_namespaces():
-        create_namespace(namespace)
-    try:
-        combined = minari.combine_datasets(loaded, new_dataset_id)
-    except ValueError as error:
-        raise DatasetError(
-            f"Minari refused to combine {[d.id for d in loaded]}: {error}. Only datasets of the same environment "
-            "(same env spec up to max_episode_steps) can be concatenated."
-        ) from error
     update: dict[str, Any] = {}
     if ref_min_score is not None and ref_max_score is not None:
         update["ref_min_score"] = float(ref_min_score)
@@ -500,6 +498,19 @@ def concatenate_datasets(
         update["eval_env_spec"] = eval_spec.to_json()
     if description is not None:
         update["description"] = description
-    if update:
-        combined.storage.update_metadata(update)
-    return combined
+
+    def build() -> None:  # runs in a staging store (build_staged): all or nothing
+        namespace = parse_dataset_id(new_dataset_id)[0]
+        if namespace is not None and namespace not in list_local_namespaces():
+            create_namespace(namespace)
+        try:
+            combined = minari.combine_datasets(loaded, new_dataset_id)
+        except ValueError as error:
+            raise DatasetError(
+                f"Minari refused to combine {[d.id for d in loaded]}: {error}. Only datasets of the same "
+                "environment (same env spec up to max_episode_steps) can be concatenated."
+            ) from error
+        if update:
+            combined.storage.update_metadata(update)
+
+    return build_staged(new_dataset_id, build, overwrite=overwrite)

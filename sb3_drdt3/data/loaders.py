@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import os
 import pathlib
+import zipfile
+import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any, Union
 
@@ -21,7 +23,13 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
-from sb3_drdt3.data._minari import env_specs, load_minari, split_flat_episodes
+from sb3_drdt3.data._minari import (
+    damaged_dataset_error,
+    env_specs,
+    load_minari,
+    open_minari,
+    split_flat_episodes,
+)
 from sb3_drdt3.data.buffer import TrajectoryBuffer, _check_action_space
 from sb3_drdt3.data.errors import DatasetError, check_step_arrays
 from sb3_drdt3.data.spaces import _leaves, flat_dim, flatten_observation, flatten_space
@@ -97,7 +105,7 @@ def load_trajectories(
                     "its data/ folder). Pass a Minari dataset id, a Minari dataset directory, or a "
                     ".hdf5/.h5/.npz file."
                 )
-            buffer = _from_minari(minari.MinariDataset(data_path), seed=seed)
+            buffer = _from_minari(open_minari(data_path), seed=seed)
         elif path.suffix.lower() in FILE_SUFFIXES or path.is_file():
             arrays = _read_file(path)
             buffer = _from_flat_arrays(arrays, env_obs_space, env_act_space, env_spec, str(path), kwargs)
@@ -149,15 +157,18 @@ def _from_minari(dataset: minari.MinariDataset, *, seed: int | None) -> Trajecto
     if getattr(dataset.storage, "FORMAT", None) == "hdf5":
         arrays = _read_minari_hdf5(dataset, observation_space, action_space)
         return TrajectoryBuffer(*arrays, **kwargs)
-    episodes = [
-        {
-            "observations": episode.observations,
-            "actions": episode.actions,
-            "rewards": episode.rewards,
-            "terminations": _last_only(episode.terminations),
-        }
-        for episode in dataset.iterate_episodes()
-    ]
+    try:
+        episodes = [
+            {
+                "observations": episode.observations,
+                "actions": episode.actions,
+                "rewards": episode.rewards,
+                "terminations": _last_only(episode.terminations),
+            }
+            for episode in dataset.iterate_episodes()
+        ]
+    except (OSError, KeyError, ValueError, IndexError) as error:  # pyarrow's errors subclass these
+        raise damaged_dataset_error(dataset, str(dataset.storage.data_path), error) from error
     return TrajectoryBuffer.from_episodes(episodes, **kwargs)
 
 
@@ -178,6 +189,19 @@ def _read_minari_hdf5(
     final arrays (plus one episode at a time) are held in memory.
     """
     file_path = pathlib.Path(dataset.storage.data_path) / "main_data.hdf5"
+    try:
+        return _read_minari_hdf5_file(dataset, file_path, observation_space, action_space)
+    except DatasetError:
+        raise
+    except KeyError as error:  # a missing episode group or dataset: h5py says "object 'x' doesn't exist"
+        raise damaged_dataset_error(dataset, str(file_path), error) from error
+    except (OSError, ValueError, TypeError) as error:  # not HDF5, truncated, unreadable
+        raise damaged_dataset_error(dataset, str(file_path), error) from error
+
+
+def _read_minari_hdf5_file(
+    dataset: minari.MinariDataset, file_path: pathlib.Path, observation_space: spaces.Space, action_space: spaces.Box
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     leaves = _leaves(observation_space)
     widths = [int(np.prod(box.shape)) for _, box in leaves]
     offsets = np.concatenate([[0], np.cumsum(widths)])
@@ -225,21 +249,38 @@ def _read_file(path: pathlib.Path) -> dict[str, Any]:
             f"Dataset file {str(path)!r} does not exist (resolved to {str(path.resolve())!r}). Check the path."
         )
     suffix = path.suffix.lower()
+    wanted = (*D4RL_REQUIRED_KEYS, "next_observations")
     if suffix == ".npz":
-        with np.load(path, allow_pickle=False) as data:
-            present = list(data.files)
-            _check_required(present, str(path))
-            return {key: data[key] for key in present if key in (*D4RL_REQUIRED_KEYS, "next_observations")}
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                present = list(data.files)
+                _check_required(present, str(path))
+                return {key: data[key] for key in present if key in wanted}
+        except DatasetError:
+            raise
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as error:
+            raise _corrupt_file(path, error, "np.savez(path, observations=..., actions=..., rewards=..., "
+                                "terminals=..., timeouts=...)") from error
     if suffix in (".hdf5", ".h5"):
-        with h5py.File(path, "r") as file:
-            present = list(file.keys())
-            _check_required(present, str(path))
-            return {
-                key: _read_h5_node(file[key])
-                for key in present
-                if key in (*D4RL_REQUIRED_KEYS, "next_observations")
-            }
+        try:
+            with h5py.File(path, "r") as file:
+                present = list(file.keys())
+                _check_required(present, str(path))
+                return {key: _read_h5_node(file[key]) for key in present if key in wanted}
+        except DatasetError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            raise _corrupt_file(path, error, "h5py (one dataset per key: observations, actions, rewards, "
+                                "terminals, timeouts)") from error
     raise DatasetError(f"Unsupported dataset file type {suffix!r} for {str(path)!r}: use .hdf5, .h5 or .npz.")
+
+
+def _corrupt_file(path: pathlib.Path, error: BaseException, writer: str) -> DatasetError:
+    return DatasetError(
+        f"Dataset file {str(path)!r} cannot be read ({type(error).__name__}: {error}): it is truncated, corrupt "
+        f"or not a {path.suffix} file (a copy or download that stopped early, or an interrupted write). Get "
+        f"an intact copy, or write it again with {writer}."
+    )
 
 
 def _read_h5_node(node: Any) -> Any:
