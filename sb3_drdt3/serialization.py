@@ -482,7 +482,17 @@ class _SafeYaml:
 
     @staticmethod
     def load(stream: Any, Loader: Any = None) -> Any:  # noqa: N803 - PyYAML's signature
-        return load_zoo_yaml(stream, repr(str(getattr(stream, "name", "the YAML document"))))
+        name = repr(str(getattr(stream, "name", "the YAML document")))
+        document = load_zoo_yaml(stream, name)
+        normalize = document.get("normalize") if isinstance(document, dict) else None
+        if isinstance(normalize, str):
+            # rl-zoo's get_saved_hyperparams eval()s a string "normalize": code from the file.
+            raise ValueError(
+                f"{name} sets normalize to the string {normalize!r}, which rl-zoo would eval() as Python code. "
+                "DRDT3 runs never use VecNormalize (their config.yml has no such entry): check where the "
+                "file came from."
+            )
+        return document
 
 
 #: The module stand-in that :func:`sb3_drdt3.zoo.enjoy` puts in place of ``yaml`` in rl-zoo's modules.

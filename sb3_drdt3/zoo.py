@@ -627,6 +627,13 @@ def _offline_test_env(
 
     def create(env_id: str, **kwargs: Any) -> VecEnv:
         hyperparams = kwargs.get("hyperparams") or {}
+        if hyperparams.get("normalize"):
+            # Our runs never use VecNormalize (training refuses it); do not unpickle a vecnormalize.pkl
+            # or obs_rms.pkl that a run folder from elsewhere may hold.
+            raise ValueError(
+                f"{kwargs.get('stats_path')!r} asks for VecNormalize statistics (a pickle), which DRDT3 runs "
+                "never write: the run folder was not made by `python -m sb3_drdt3.train`. Check where it came from."
+            )
         yaml_eval_env_kwargs = hyperparams.pop("eval_env_kwargs", None)
         hyperparams.pop("search_space", None)
         args_path = Path(kwargs.get("stats_path") or "") / "args.yml"

@@ -292,4 +292,12 @@ def test_zoo_run_files_are_read_without_unsafe_yaml(tmp_path):
     with zoo._patched(rl_zoo3.utils, "yaml", safe_yaml):
         with pytest.raises(ValueError, match="Python object"):
             rl_zoo3.utils.get_saved_hyperparams(str(tmp_path))
+        # rl-zoo eval()s a string "normalize" from config.yml: refused before it gets there.
+        (tmp_path / "config.yml").write_text(yaml.dump(OrderedDict(normalize=f"open({str(marker)!r}, 'w')")))
+        with pytest.raises(ValueError, match="eval"):
+            rl_zoo3.utils.get_saved_hyperparams(str(tmp_path))
     assert not marker.exists()
+    # A run folder asking for VecNormalize statistics (pickles) is refused before they are unpickled.
+    create = zoo._offline_test_env(lambda *args, **kwargs: pytest.fail("create_test_env reached"), None)
+    with pytest.raises(ValueError, match="VecNormalize"):
+        create("Pendulum-v1", stats_path=str(tmp_path), hyperparams={"normalize": True})
