@@ -356,6 +356,10 @@ def test_runtime_errors(drdt3_onnx: Path, monkeypatch: pytest.MonkeyPatch, tmp_p
     _, state = policy.predict(obs, None, None, deterministic=True)
     with pytest.raises(ValueError, match="holds 2 envs but the observation has 3"):
         policy.predict(np.zeros((3, 4)), state, deterministic=True, rewards=np.zeros(3))
+    with pytest.raises(ValueError, match=r"state.states has shape \(2, 4, 3\), expected \(2, 4, 4\)"):
+        policy.predict(obs, (np.zeros((2, 4, 3), np.float32), *state[1:]), deterministic=True, rewards=np.zeros(2))
+    with pytest.raises(TypeError, match="state must be the context"):
+        policy.predict(obs, "state", deterministic=True)
     with pytest.raises(RuntimeError, match="rewards="):
         policy.predict(obs, state, np.zeros(2, bool), deterministic=True)
     with pytest.raises(ValueError, match=r"deterministic graph.*deterministic=False"):

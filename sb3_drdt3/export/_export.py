@@ -229,7 +229,8 @@ def export_onnx(
     level = onnx_logger.level
     onnx_logger.setLevel(logging.ERROR)  # "torchvision is not installed" and similar notices
     try:
-        with th.no_grad(), warnings.catch_warnings():
+        # fp32 whatever the caller's autocast state (bf16 training runs under autocast)
+        with th.no_grad(), th.autocast("cpu", enabled=False), warnings.catch_warnings():
             warnings.simplefilter("ignore")
             program = th.onnx.export(
                 step,

@@ -302,6 +302,35 @@ class OnnxSeqPolicy:
             )
         return np.concatenate(parts, axis=1).astype(np.float32, copy=False), batched_flags[0]
 
+    def _checked_context(self, state: Any, n_envs: int) -> OnnxContext:
+        """``state`` (the 5 arrays a previous ``predict`` returned) as a context of ``n_envs`` rows."""
+        if not isinstance(state, tuple) or len(state) != len(OnnxContext._fields):
+            raise TypeError(
+                f"state must be the context a previous predict returned (5 arrays: {OnnxContext._fields}), "
+                f"got {type(state).__name__}. Pass state=None at the start."
+            )
+        k = self.context_len
+        expected = {
+            "states": ((n_envs, k, self.obs_dim), np.float32),
+            "actions": ((n_envs, k, self.act_dim), np.float32),
+            "returns_to_go": ((n_envs, k), np.float32),
+            "timesteps": ((n_envs, k), np.int64),
+            "lengths": ((n_envs,), np.int64),
+        }
+        arrays = [np.asarray(a) for a in state]
+        if arrays[4].ndim == 1 and arrays[4].shape[0] != n_envs:
+            raise ValueError(
+                f"The context holds {arrays[4].shape[0]} envs but the observation has {n_envs}: "
+                "pass state=None when the number of envs changes."
+            )
+        for (name, (shape, _)), array in zip(expected.items(), arrays):
+            if array.shape != shape:
+                raise ValueError(
+                    f"state.{name} has shape {array.shape}, expected {shape}: the state comes from another "
+                    "model or number of envs; pass state=None to start afresh."
+                )
+        return OnnxContext(*(a.astype(dtype, copy=False) for a, (_, dtype) in zip(arrays, expected.values())))
+
     # ------------------------------------------------------------------ acting
     def act(self, context: OnnxContext, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """Run the graph on a context whose newest slot holds the current step.
@@ -356,12 +385,7 @@ class OnnxSeqPolicy:
         bad = np.flatnonzero(~np.all(np.isfinite(obs), axis=1))
         if bad.size:
             raise ValueError(f"The observation of envs {bad.tolist()} has non-finite (NaN or inf) values.")
-        context = OnnxContext(*state) if state is not None else self.initial_context(n_envs)
-        if context.lengths.shape[0] != n_envs:
-            raise ValueError(
-                f"The context holds {context.lengths.shape[0]} envs but the observation has {n_envs}: "
-                "pass state=None when the number of envs changes."
-            )
+        context = self._checked_context(state, n_envs) if state is not None else self.initial_context(n_envs)
         if episode_start is None:
             episode_start = np.zeros(n_envs, dtype=bool)
         episode_start = np.asarray(episode_start, dtype=bool).reshape(-1)
