@@ -125,11 +125,11 @@ def _allowed_class(module: str, name: str) -> type | None:
     """The class ``module.name`` when it is one of the kinds DRDT3 saves, else None.
 
     A class in a module that is not imported yet is only imported when the module belongs to a
-    package that is safe to import (gymnasium's spaces, torch.optim, this package); a subclass of
+    package that is safe to import (gymnasium's spaces, torch.optim); a subclass of
     :class:`~sb3_drdt3.policies.SeqPolicy` defined elsewhere (a user's policy) must be imported
-    by the user before loading.
+    by the user before loading (this package's own modules are: some of them run a command line).
     """
-    safe_to_import = _within(module, (*_SPACE_MODULES, *_OPTIMIZER_MODULES, "sb3_drdt3"))
+    safe_to_import = _within(module, (*_SPACE_MODULES, *_OPTIMIZER_MODULES))
     if module not in sys.modules:
         if not safe_to_import:
             return None

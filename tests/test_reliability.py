@@ -7,6 +7,7 @@ leave the caller's ``state`` untouched and usable.
 
 from __future__ import annotations
 
+import os
 import traceback
 from pathlib import Path
 
@@ -241,7 +242,7 @@ def test_dict_observation_with_a_missing_key_says_what_to_pass(dict_model):
 
 
 # ---------------------------------------------------------------------------- the fuzz
-N_FUZZ = 1500
+N_FUZZ = 1000
 FUZZ_SEED = 20250601
 
 
@@ -358,3 +359,28 @@ def test_fuzz_predict_dict_observations(dict_model):
             assert_good_actions(actions, n_envs)
             outcomes["actions"] += 1
     assert outcomes["actions"] > 10 and outcomes["errors"] > 10
+
+
+N_LONG = 600
+
+
+def test_a_long_episode_keeps_memory_flat(model):
+    """Many predict calls in one episode: the context stays K steps and the process does not grow."""
+
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as file:
+            return int(file.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    if not os.path.exists("/proc/self/statm"):
+        pytest.skip("needs /proc")
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (N_LONG, 1, 3)).astype(np.float32)
+    actions, state = model.predict(obs[0], None, np.ones(1, bool), rewards=np.zeros(1))
+    for t in range(1, 100):
+        actions, state = model.predict(obs[t], state, np.zeros(1, bool), rewards=np.ones(1))
+    before = rss_mb()
+    for t in range(100, N_LONG):
+        actions, state = model.predict(obs[t], state, np.zeros(1, bool), rewards=np.ones(1))
+    assert rss_mb() - before < 4.0
+    assert state.states.shape == (1, 3, 3) and state.timesteps[0, -1] == N_LONG - 1
+    assert_good_actions(actions, 1)

@@ -301,3 +301,51 @@ def test_zoo_run_files_are_read_without_unsafe_yaml(tmp_path):
     create = zoo._offline_test_env(lambda *args, **kwargs: pytest.fail("create_test_env reached"), None)
     with pytest.raises(ValueError, match="VecNormalize"):
         create("Pendulum-v1", stats_path=str(tmp_path), hyperparams={"normalize": True})
+
+
+# ---------------------------------------------------------------------------- kill -9 during learn
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_kill_during_learn_with_checkpoints_then_resume_equals_an_uninterrupted_run(tmp_path):
+    n_steps = 40
+    model = tiny_model()  # the parent's copy stays untouched by the child's training
+    ckpt_dir = tmp_path / "ckpt"
+    pid = os.fork()
+    if pid == 0:
+        try:
+            model.learn(n_steps, callback=CheckpointCallback(save_freq=4, save_path=str(ckpt_dir), name_prefix="c"),
+                        log_interval=None)
+            time.sleep(60)  # finished early: wait for the kill
+        finally:
+            os._exit(0)
+    deadline = time.perf_counter() + 60
+    while not (ckpt_dir.is_dir() and len(os.listdir(ckpt_dir)) >= 3) and time.perf_counter() < deadline:
+        time.sleep(0.01)
+    time.sleep(float(np.random.default_rng(1).uniform(0.0, 0.1)))
+    os.kill(pid, signal.SIGKILL)
+    os.waitpid(pid, 0)
+    steps = sorted(int(name.split("_")[1]) for name in os.listdir(ckpt_dir) if name.endswith("_steps.zip"))
+    latest = steps[-1]
+    resumed = DRDT3.load(ckpt_dir / f"c_{latest}_steps.zip", env=ToyEnv(), dataset=toy_episodes())
+    assert resumed.num_timesteps == latest
+    resumed.learn(n_steps - latest, reset_num_timesteps=False, log_interval=None)
+    assert resumed.num_timesteps == n_steps
+    model.learn(n_steps, log_interval=None)  # the uninterrupted run
+    th.testing.assert_close(params(resumed), params(model), rtol=0, atol=0)
+
+
+def test_seeded_training_is_identical_across_processes(tmp_path):
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, torch as th; sys.path.insert(0, sys.argv[1]); th.set_num_threads(1)\n"
+        "from test_reliability import tiny_model\n"
+        "m = tiny_model(); m.learn(10, log_interval=None)\n"
+        "th.save(th.cat([p.detach().flatten() for p in m.policy.parameters()]), sys.argv[2])\n"
+    )
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONHASHSEED": "random"}
+    subprocess.run([sys.executable, "-c", script, str(Path(__file__).parent), str(tmp_path / "p.pt")],
+                   check=True, env=env, timeout=300)
+    model = tiny_model()
+    model.learn(10, log_interval=None)
+    th.testing.assert_close(th.load(tmp_path / "p.pt"), params(model), rtol=0, atol=0)
