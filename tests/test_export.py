@@ -23,6 +23,8 @@ import onnxruntime as ort
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_drdt3 import DRDT3, DT
@@ -183,6 +185,16 @@ def test_four_env_episodes_match_torch_predict(drdt3: DRDT3, drdt3_onnx: Path) -
     """A VecEnv with reward feedback (rewards read from the tagged observations), episode starts mid-batch."""
     mixed = run_vec_episodes(drdt3, OnnxSeqPolicy(drdt3_onnx, num_threads=1), pendulum, n_envs=4, n_ends=8)
     assert mixed >= 2
+
+
+def test_evaluate_policy_runs_the_onnx_policy(drdt3: DRDT3, drdt3_onnx: Path) -> None:
+    """SB3's evaluate_policy drives OnnxSeqPolicy like the model (rewards from the tagged observations)."""
+    results = []
+    for policy in (drdt3, OnnxSeqPolicy(drdt3_onnx, num_threads=1)):
+        venv = drdt3.wrap_env(DummyVecEnv([lambda: Monitor(pendulum())] * 2))
+        venv.seed(11)
+        results.append(evaluate_policy(policy, venv, n_eval_episodes=6, return_episode_rewards=True))
+    assert results[0] == results[1] and len(results[0][0]) == 6
 
 
 def test_dict_observations_match_torch_predict(dt_dict: DT, tmp_path: Path) -> None:
