@@ -11,6 +11,7 @@ so the paper's comparison is three class names.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import time
@@ -46,6 +47,21 @@ SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
 _ACTION_BOUND_TOLERANCE = 1e-3
 
 
+def bf16_support(device: th.device) -> tuple[bool, str]:
+    """Whether bf16 autocast runs fast on ``device``, and if not why (for the fallback warning)."""
+    if device.type == "cuda":
+        return (th.cuda.is_bf16_supported(), "this GPU has no bf16 support")
+    if device.type == "cpu":
+        mkldnn = getattr(th.ops, "mkldnn", None)
+        check = getattr(mkldnn, "_is_mkldnn_bf16_supported", None)
+        if not th.backends.mkldnn.is_available() or check is None:
+            return False, "this torch build has no oneDNN bf16 kernels"
+        if not check():
+            return False, "this CPU lacks AVX512-BF16/AMX (no fast bf16 matmuls)"
+        return True, ""
+    return False, f"bf16 autocast is not set up for device type {device.type!r}"
+
+
 class GradientStepProgressBar(ProgressBarCallback):
     """SB3's progress bar, counting one gradient step per call whatever the number of eval envs."""
 
@@ -74,6 +90,19 @@ class DRDT3(BaseAlgorithm):
     :param n_diffusion_steps: N, the refiner's diffusion steps.
     :param dt3_loss_coef: zeta, the weight of the DT3 (coarse action) loss.
     :param dt3_loss: ``"l1"`` (the paper), ``"l2"`` or ``None`` (diffusion loss only).
+    :param dt3_loss_reduction: how the DT3 loss reduces the action dimensions: ``"sum"`` (the paper's
+        ``||a - a~||_1 / (K a_max)``: summed over dimensions, averaged over the real steps; actions are
+        scaled so that ``a_max = 1``) or ``"mean"`` (averaged over dimensions too, as DT's MSE; before
+        0.2 this was DRDT3's only reduction, an effective ``zeta / act_dim``).
+    :param refiner_stop_gradient: detach the coarse action the refiner is conditioned on, so that
+        the diffusion loss trains the refiner only and the sequence model learns from ``L_dt3`` alone
+        (not in the paper: a measured option, see ``benchmarks/README.md``).
+    :param precision: ``"fp32"`` or ``"bf16"``: run the training forward in bfloat16 autocast (AMX on
+        recent Intel CPUs, tensor cores on CUDA). Master weights, optimizer state, the diffusion
+        noise and the losses stay fp32. Falls back to fp32 with a warning where bf16 is unsupported.
+    :param compile: compile the training step's forward and loss with ``torch.compile`` (once per
+        batch shape; the first step takes a minute or more on CPU). Acting is compiled separately by
+        ``model.policy.compile()``.
     :param refiner: ``"diffusion"`` (DRDT3) or ``None`` (DT3 / DT: the coarse action is the action).
     :param target_return: the return-to-go each evaluation episode starts from. ``None``: the
         paper's rule, ``rtg_scale_factor * max dataset return`` (``max / rtg_scale_factor`` if the
@@ -110,6 +139,10 @@ class DRDT3(BaseAlgorithm):
         n_diffusion_steps: int = 5,
         dt3_loss_coef: float = 0.2,
         dt3_loss: str | None = "l1",
+        dt3_loss_reduction: str = "sum",
+        refiner_stop_gradient: bool = False,
+        precision: str = "fp32",
+        compile: bool = False,
         refiner: str | None = "diffusion",
         target_return: float | None = None,
         rtg_scale_factor: float = 1.0,
@@ -129,6 +162,10 @@ class DRDT3(BaseAlgorithm):
             raise ValueError(f"dt3_loss must be 'l1', 'l2' or None, got {dt3_loss!r}.")
         if refiner not in ("diffusion", None):
             raise ValueError(f"refiner must be 'diffusion' or None, got {refiner!r}.")
+        if dt3_loss_reduction not in ("sum", "mean"):
+            raise ValueError(f"dt3_loss_reduction must be 'sum' (the paper) or 'mean', got {dt3_loss_reduction!r}.")
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}.")
         if refiner is None and dt3_loss is None:
             raise ValueError("Without a refiner the DT3 loss is the only loss: set dt3_loss='l1' or 'l2'.")
 
@@ -162,6 +199,10 @@ class DRDT3(BaseAlgorithm):
         self.n_diffusion_steps = n_diffusion_steps
         self.dt3_loss_coef = dt3_loss_coef
         self.dt3_loss = dt3_loss
+        self.dt3_loss_reduction = dt3_loss_reduction
+        self.refiner_stop_gradient = refiner_stop_gradient
+        self.precision = precision
+        self.compile = compile
         self.refiner = refiner
         self.target_return = target_return
         self.rtg_scale_factor = rtg_scale_factor
@@ -185,6 +226,12 @@ class DRDT3(BaseAlgorithm):
     # ------------------------------------------------------------------ set-up
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
+        # Models saved before these options existed load with the behaviour they were trained with.
+        for name, old in (("dt3_loss_reduction", "mean"), ("refiner_stop_gradient", False),
+                          ("precision", "fp32"), ("compile", False)):
+            self.__dict__.setdefault(name, old)
+        self._amp_dtype = self._resolve_precision()
+        self._compiled_losses = None
         self.set_random_seed(self.seed)
         policy_kwargs = dict(self.policy_kwargs)
         policy_kwargs.setdefault("max_timestep", self._default_max_timestep())
@@ -391,38 +438,81 @@ class DRDT3(BaseAlgorithm):
         policy = self.policy
         if not policy.training:
             policy.set_training_mode(True)
-        device = self.device
-        states = th.as_tensor(batch.states, device=device)
-        actions = policy.scale_actions(th.as_tensor(batch.actions, device=device)).clamp(-1.0, 1.0)
-        rtg = th.as_tensor(batch.returns_to_go, device=device)
-        timesteps = th.as_tensor(batch.timesteps, device=device)
-        mask = th.as_tensor(batch.mask, device=device)
-
-        coarse = policy.coarse_actions(states, actions, rtg, timesteps, mask)  # (B, K, A)
-        loss = th.zeros((), device=device)
-        out: dict[str, th.Tensor | float] = {}
-        if self.dt3_loss is not None:
-            real = mask.unsqueeze(-1).to(coarse.dtype)  # (B, K, 1)
-            error = (coarse - actions).abs() if self.dt3_loss == "l1" else (coarse - actions).square()
-            dt3 = (error * real).sum() / (real.sum() * coarse.shape[-1])
-            weight = self.dt3_loss_coef if policy.refiner is not None else 1.0
-            loss = loss + weight * dt3
-            out["dt3_loss"] = dt3.detach()
-        if policy.refiner is not None:
-            # The newest position (K-1) is real in every left-padded window.
-            diff = policy.refiner.loss(actions[:, -1], coarse[:, -1])
-            loss = loss + diff
-            out["diffusion_loss"] = diff.detach()
+        states, actions, rtg, timesteps, mask = policy.batch_to_tensors(batch)
+        losses = self._loss_function()(states, actions, rtg, timesteps, mask)
 
         lr = self._learning_rate_now()
         for group in policy.optimizer.param_groups:
             group["lr"] = lr
         policy.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        losses["loss"].backward()
         grad_norm = th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
         policy.optimizer.step()
-        out.update(loss=loss.detach(), learning_rate=lr, grad_norm=grad_norm.detach())
+        out: dict[str, th.Tensor | float] = {k: v.detach() for k, v in losses.items()}
+        out.update(learning_rate=lr, grad_norm=grad_norm.detach())
         return out
+
+    def _loss_function(self):
+        """:meth:`compute_losses`, or its ``torch.compile``'d version with ``compile=True`` (built once)."""
+        if not self.compile:
+            return self.compute_losses
+        if getattr(self, "_compiled_losses", None) is None:
+            self._compiled_losses = th.compile(self.compute_losses)
+        return self._compiled_losses
+
+    def compute_losses(
+        self, states: th.Tensor, actions: th.Tensor, returns_to_go: th.Tensor, timesteps: th.Tensor, mask: th.Tensor
+    ) -> dict[str, th.Tensor]:
+        """The training losses of one batch of windows (the forward pass of a gradient step).
+
+        :param states: ``(B, K, obs_dim)`` raw states; ``actions`` ``(B, K, act_dim)`` scaled to
+            ``[-1, 1]``; ``returns_to_go`` ``(B, K)`` raw; ``timesteps`` ``(B, K)`` int64; ``mask``
+            ``(B, K)`` bool (see :meth:`SeqPolicy.batch_to_tensors`).
+        :return: fp32 scalars ``loss`` (what is minimised), and ``dt3_loss`` / ``diffusion_loss``
+            where they apply: ``loss = diffusion_loss + zeta * dt3_loss`` with a refiner, else
+            ``loss = dt3_loss``.
+        """
+        policy = self.policy
+        with self._autocast():
+            # coarse (B, K, A); condition (B, K, C): what the refiner sees (the coarse action, by default)
+            coarse, condition = policy.coarse_and_condition(states, actions, returns_to_go, timesteps, mask)
+        coarse = coarse.float()
+        loss = th.zeros((), device=coarse.device)
+        out: dict[str, th.Tensor] = {}
+        if self.dt3_loss is not None:
+            real = mask.unsqueeze(-1).to(coarse.dtype)  # (B, K, 1)
+            error = (coarse - actions).abs() if self.dt3_loss == "l1" else (coarse - actions).square()
+            per_step = real.sum() * (coarse.shape[-1] if self.dt3_loss_reduction == "mean" else 1)
+            dt3 = (error * real).sum() / per_step
+            weight = self.dt3_loss_coef if policy.refiner is not None else 1.0
+            loss = loss + weight * dt3
+            out["dt3_loss"] = dt3
+        if policy.refiner is not None:
+            # The newest position (K-1) is real in every left-padded window.
+            condition = condition[:, -1].detach() if self.refiner_stop_gradient else condition[:, -1]
+            with self._autocast():
+                diff = policy.refiner.loss(actions[:, -1], condition)
+            loss = loss + diff
+            out["diffusion_loss"] = diff
+        out["loss"] = loss
+        return out
+
+    def _autocast(self):
+        """bf16 autocast on the model's device with ``precision="bf16"`` (where supported), else a no-op."""
+        dtype = getattr(self, "_amp_dtype", None)
+        if dtype is None:
+            return contextlib.nullcontext()
+        return th.autocast(self.device.type, dtype=dtype)
+
+    def _resolve_precision(self) -> th.dtype | None:
+        """The autocast dtype for ``self.precision``; warns and returns None (fp32) where bf16 is unsupported."""
+        if self.precision == "fp32":
+            return None
+        supported, why = bf16_support(self.device)
+        if not supported:
+            warnings.warn(f"precision='bf16' is not supported here ({why}): training in fp32.", stacklevel=3)
+            return None
+        return th.bfloat16
 
     def _record_losses(self, losses: dict[str, th.Tensor | float], start: float, steps_at_start: int) -> None:
         for key, value in losses.items():
@@ -452,7 +542,8 @@ class DRDT3(BaseAlgorithm):
         return self.policy.predict(observation, state, episode_start, deterministic, rewards=rewards)
 
     def _excluded_save_params(self) -> list[str]:
-        excluded = [*super()._excluded_save_params(), "_buffer"]
+        # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)
+        excluded = [*super()._excluded_save_params(), "_buffer", "_compiled_losses", "_amp_dtype"]
         if not isinstance(self.dataset, (str, Path)):
             excluded.append("dataset")  # never pickle a dataset object into the zip
         return excluded
@@ -526,7 +617,6 @@ class DRDT3(BaseAlgorithm):
         )
 
 
-
 class DT3(DRDT3):
     """Decision TTT: DRDT3 without the diffusion refiner (the coarse action is the action, L1 loss)."""
 
@@ -542,6 +632,7 @@ class DT(DRDT3):
     def __init__(self, policy: str | type[SeqPolicy], env: GymEnv | str | None = None, dataset: Any = None, **kwargs: Any):
         kwargs.setdefault("refiner", None)
         kwargs.setdefault("dt3_loss", "l2")
+        kwargs.setdefault("dt3_loss_reduction", "mean")  # DT's MSE: the mean over action dimensions too
         policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
         policy_kwargs.setdefault("sequence_model", "gpt")
         kwargs["policy_kwargs"] = policy_kwargs

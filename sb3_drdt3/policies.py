@@ -25,6 +25,8 @@ from sb3_drdt3.data import flatten_observation, flatten_space
 from sb3_drdt3.nn import DT3, DiffusionRefiner
 from sb3_drdt3.wrappers import get_prev_rewards
 
+REFINER_CONDITIONS = ("coarse", "coarse_state", "coarse_hidden")
+
 
 class SeqContext(NamedTuple):
     """The rolling K-step context of ``n_envs`` episodes, left-aligned like the training windows.
@@ -57,8 +59,13 @@ class SeqPolicy(BasePolicy):
     :param dropout: dropout in the sequence model.
     :param ttt_inner: TTT inner model, ``"ln_residual"`` (reference TTT-Linear) or ``"wx"`` (paper's f(x)=Wx).
     :param ttt_mini_batch_size: TTT mini-batch size (``None``: the whole 3K-token context, one chunk).
+    :param ttt_n_heads: TTT heads (``None``: ``n_heads``, the paper's tied heads).
     :param refiner: ``"diffusion"`` (DRDT3) or ``None`` (the coarse action is the action: DT3/DT).
     :param n_diffusion_steps: N, the diffusion steps of the refiner.
+    :param refiner_condition: what the refiner is conditioned on besides the diffusion step:
+        ``"coarse"`` (the paper: DT3's coarse action only), ``"coarse_state"`` (also the current
+        normalised state) or ``"coarse_hidden"`` (also DT3's final hidden state at the current state
+        token). The last two are measured options beyond the paper (``benchmarks/README.md``).
     :param refiner_kwargs: extra keyword arguments of :class:`sb3_drdt3.nn.DiffusionRefiner`
         (noise approximator variant, conditioning, widths).
     :param return_scale: returns-to-go are divided by this before entering the network.
@@ -80,9 +87,11 @@ class SeqPolicy(BasePolicy):
         dropout: float = 0.1,
         ttt_inner: str = "ln_residual",
         ttt_mini_batch_size: int | None = None,
+        ttt_n_heads: int | None = None,
         refiner: str | None = "diffusion",
         n_diffusion_steps: int = 5,
         refiner_kwargs: dict[str, Any] | None = None,
+        refiner_condition: str = "coarse",
         return_scale: float = 1000.0,
         optimizer_class: type[th.optim.Optimizer] = th.optim.AdamW,
         optimizer_kwargs: dict[str, Any] | None = None,
@@ -115,9 +124,13 @@ class SeqPolicy(BasePolicy):
         self.dropout = dropout
         self.ttt_inner = ttt_inner
         self.ttt_mini_batch_size = ttt_mini_batch_size
+        self.ttt_n_heads = ttt_n_heads
         self.refiner_name = refiner
         self.n_diffusion_steps = n_diffusion_steps
         self.refiner_kwargs = dict(refiner_kwargs or {})
+        if refiner_condition not in REFINER_CONDITIONS:
+            raise ValueError(f"refiner_condition must be one of {REFINER_CONDITIONS}, got {refiner_condition!r}.")
+        self.refiner_condition = refiner_condition
         self.return_scale = return_scale
 
         # Dataset statistics and the evaluation target live in buffers: they are saved with the model.
@@ -143,10 +156,14 @@ class SeqPolicy(BasePolicy):
             dropout=self.dropout,
             ttt_inner=self.ttt_inner,
             ttt_mini_batch_size=self.ttt_mini_batch_size,
+            ttt_n_heads=self.ttt_n_heads,
         )
         self.refiner: DiffusionRefiner | None = None
         if self.refiner_name == "diffusion":
-            self.refiner = DiffusionRefiner(self.act_dim, n_steps=self.n_diffusion_steps, **self.refiner_kwargs)
+            extra = {"coarse": 0, "coarse_state": self.obs_dim, "coarse_hidden": self.embed_dim}[self.refiner_condition]
+            self.refiner = DiffusionRefiner(
+                self.act_dim, n_steps=self.n_diffusion_steps, **{"cond_dim": self.act_dim + extra, **self.refiner_kwargs}
+            )
 
         # AdamW decays the weights of Linear layers only: not biases, norms, embedding tables, TTT's
         # initial inner state or Mamba's A (as DT excludes embeddings and norms).
@@ -175,9 +192,11 @@ class SeqPolicy(BasePolicy):
             dropout=self.dropout,
             ttt_inner=self.ttt_inner,
             ttt_mini_batch_size=self.ttt_mini_batch_size,
+            ttt_n_heads=self.ttt_n_heads,
             refiner=self.refiner_name,
             n_diffusion_steps=self.n_diffusion_steps,
             refiner_kwargs=self.refiner_kwargs,
+            refiner_condition=self.refiner_condition,
             return_scale=self.return_scale,
             lr_schedule=self._dummy_schedule,
         )
@@ -220,6 +239,22 @@ class SeqPolicy(BasePolicy):
             timesteps.clamp(0, self.max_timestep - 1),
         )
 
+    def batch_to_tensors(self, batch: Any) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """A :class:`~sb3_drdt3.data.TrajectoryBatch` -> the tensors the networks train on, on this device.
+
+        :return: ``states (B, K, obs_dim)`` raw, ``actions (B, K, act_dim)`` scaled to ``[-1, 1]``,
+            ``returns_to_go (B, K)`` raw, ``timesteps (B, K)`` int64, ``mask (B, K)`` bool. On CUDA the
+            arrays go through pinned memory with asynchronous copies (no host synchronisation).
+        """
+        device = self.device
+        if device.type == "cuda":
+            tensors = [th.from_numpy(np.ascontiguousarray(x)).pin_memory().to(device, non_blocking=True)
+                       for x in batch]
+        else:
+            tensors = [th.as_tensor(x, device=device) for x in batch]
+        states, actions, rtg, timesteps, mask = tensors
+        return states, self.scale_actions(actions).clamp(-1.0, 1.0), rtg, timesteps, mask
+
     # ------------------------------------------------------------------ acting
     def coarse_actions(
         self,
@@ -232,7 +267,32 @@ class SeqPolicy(BasePolicy):
     ) -> th.Tensor:
         """DT3's coarse actions ``(B, K, act_dim)`` in ``[-1, 1]`` for raw windows ``(B, K, .)``
         (``last_only``: the newest step's only, ``(B, act_dim)``)."""
-        return self.dt3(*self.preprocess(states, actions, returns_to_go, timesteps), mask, last_only=last_only)
+        return self.coarse_and_condition(states, actions, returns_to_go, timesteps, mask, last_only)[0]
+
+    def coarse_and_condition(
+        self,
+        states: th.Tensor,
+        actions: th.Tensor,
+        returns_to_go: th.Tensor,
+        timesteps: th.Tensor,
+        mask: th.Tensor,
+        last_only: bool = False,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """DT3's coarse actions and the refiner's condition for raw windows ``(B, K, .)``.
+
+        :return: ``coarse (B, K, act_dim)`` and ``condition (B, K, C)`` (``last_only``: ``(B, act_dim)``
+            and ``(B, C)``, the newest step's). The condition is the coarse action (``C = act_dim``), or
+            it followed by the normalised state or DT3's hidden state (see ``refiner_condition``).
+        """
+        inputs = self.preprocess(states, actions, returns_to_go, timesteps)
+        if self.refiner_condition == "coarse_hidden":
+            coarse, hidden = self.dt3(*inputs, mask, last_only=last_only, return_hidden=True)
+            return coarse, th.cat((coarse, hidden.to(coarse.dtype)), dim=-1)
+        coarse = self.dt3(*inputs, mask, last_only=last_only)
+        if self.refiner_condition == "coarse_state":
+            state = inputs[0][:, -1] if last_only else inputs[0]
+            return coarse, th.cat((coarse, state.to(coarse.dtype)), dim=-1)
+        return coarse, coarse
 
     def act(
         self,
@@ -245,14 +305,17 @@ class SeqPolicy(BasePolicy):
     ) -> th.Tensor:
         """The action ``(B, act_dim)`` in ``[-1, 1]`` for the newest step (position K-1) of each window.
 
-        With a refiner, the coarse action conditions the reverse diffusion; ``deterministic=True``
-        runs the reverse chain's mean path (start at 0, no injected noise), so the same inputs always
-        give the same action, whatever else is in the batch.
+        With a refiner, the coarse action (and, per ``refiner_condition``, the state or DT3's hidden
+        state) conditions the reverse diffusion; ``deterministic=True`` runs the reverse chain's mean
+        path (start at 0, no injected noise), so the same inputs always give the same action,
+        whatever else is in the batch.
         """
-        coarse = self.coarse_actions(states, actions, returns_to_go, timesteps, mask, last_only=True)
+        coarse, condition = self.coarse_and_condition(
+            states, actions, returns_to_go, timesteps, mask, last_only=True
+        )
         if self.refiner is None:
             return coarse
-        return self.refiner.sample(coarse, deterministic=deterministic)
+        return self.refiner.sample(condition, deterministic=deterministic)
 
     def initial_context(self, n_envs: int) -> SeqContext:
         """An empty context for ``n_envs`` episodes (no step seen yet)."""

@@ -50,8 +50,17 @@ class CausalSelfAttention(nn.Module):
         B, L, D = x.shape
         q, k, v = self.c_attn(x).view(B, L, 3, self.n_heads, D // self.n_heads).permute(2, 0, 3, 1, 4)
         p = self.dropout if self.training else 0.0
-        if mask is None:
-            y = F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # CPU SDPA in bf16 is ~4x slower than fp32 at these short sequences (benchmarks/README.md):
+            # the projections run in bf16, the attention itself in fp32.
+            with torch.autocast("cpu", enabled=False):
+                y = self._attend(q.float(), k.float(), v.float(), mask, p)
         else:
-            y = F.scaled_dot_product_attention(q, k, v, attn_mask=self._attn_mask(mask.bool()), dropout_p=p)
+            y = self._attend(q, k, v, mask, p)
         return self.resid_dropout(self.c_proj(y.transpose(1, 2).reshape(B, L, D)))
+
+    def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, p: float):
+        """SDPA of q, k, v (B,H,L,d) with the causal/key-padding mask -> (B,H,L,d)."""
+        if mask is None:
+            return F.scaled_dot_product_attention(q, k, v, dropout_p=p, is_causal=True)
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=self._attn_mask(mask.bool()), dropout_p=p)

@@ -60,7 +60,7 @@ class SinusoidalEmbedding(nn.Module):
 
 
 class ConditionEmbedder(nn.Module):
-    """c = MLP([sinusoidal(i), coarse]): (B,), (B,A) -> (B, hidden)."""
+    """c = MLP([sinusoidal(i), condition]): (B,), (B,C) -> (B, hidden). ``act_dim`` is C, the condition's width."""
 
     def __init__(self, act_dim: int, hidden_dim: int, freq_dim: int = 16) -> None:
         super().__init__()
@@ -173,8 +173,9 @@ class NoiseApproximator(nn.Module):
         mlp: ``"gated"`` (paper) or ``"plain"`` (ablation); aliases ``"gated_mlp"`` / ``"mlp"``.
         conditioning: ``"adaln"`` (paper, adaLN-Zero) or ``"in_context"`` (ablation).
         freq_dim: size of the sinusoidal step embedding.
+        cond_dim: width C of the condition (``None``: A, the coarse action alone).
 
-    Shapes: ``forward(x (B,A), i (B,) long in 1..N, cond (B,A)) -> eps_hat (B,A)``.
+    Shapes: ``forward(x (B,A), i (B,) long in 1..N, cond (B,C)) -> eps_hat (B,A)``.
     """
 
     def __init__(
@@ -186,6 +187,7 @@ class NoiseApproximator(nn.Module):
         mlp: str = "gated",
         conditioning: str = "adaln",
         freq_dim: int = 16,
+        cond_dim: int | None = None,
     ) -> None:
         super().__init__()
         mlp = {"gated_mlp": "gated", "mlp": "plain"}.get(mlp, mlp)
@@ -194,7 +196,7 @@ class NoiseApproximator(nn.Module):
         if conditioning not in ("adaln", "in_context"):
             raise ValueError(f"conditioning must be 'adaln' or 'in_context', got {conditioning!r}")
         self.mlp_type, self.conditioning = mlp, conditioning
-        self.cond_embed = ConditionEmbedder(act_dim, hidden_dim, freq_dim)
+        self.cond_embed = ConditionEmbedder(cond_dim or act_dim, hidden_dim, freq_dim)
         if conditioning == "adaln":
             self.x_embed = nn.Linear(act_dim, hidden_dim)
             self.blocks = nn.ModuleList(
@@ -366,13 +368,15 @@ class DiffusionRefiner(nn.Module):
     ) -> torch.Tensor:
         """mean ||eps - eps_theta(a^i, i, coarse)||^2 with i ~ U{1..N}, eps ~ N(0, I).
 
-        actions, coarse (B,A) in [-1, 1] -> scalar. Gradients flow into ``coarse`` (not detached).
+        actions (B,A) in [-1, 1], coarse (B,C) the condition (see :meth:`sample`) -> scalar.
+        Gradients flow into ``coarse`` (not detached).
         """
         if noise is None:
             noise = torch.randn_like(actions)
         if i is None:
             i = torch.randint(1, self.n_steps + 1, (actions.shape[0],), device=actions.device)
-        return F.mse_loss(self.model(self.q_sample(actions, i, noise), i, coarse), noise)
+        # (.float(): under bf16 autocast the network runs in bf16, the loss stays fp32)
+        return F.mse_loss(self.model(self.q_sample(actions, i, noise), i, coarse).float(), noise)
 
     def sample(
         self,
@@ -381,7 +385,10 @@ class DiffusionRefiner(nn.Module):
         generator: torch.Generator | None = None,
         noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Reverse chain a^N -> a^0 conditioned on ``coarse`` (B,A); returns a^0 (B,A) in [-1, 1].
+        """Reverse chain a^N -> a^0 conditioned on ``coarse`` (B,C); returns a^0 (B,A) in [-1, 1].
+
+        ``coarse`` is the refiner's condition: the coarse action (C = A), or the coarse action
+        followed by extra features (``cond_dim`` of the approximator; see ``SeqPolicy.refiner_condition``).
 
         ``deterministic=True`` follows the chain's mean path: a^N = 0 and no noise at any step, so
         the output is a fixed function of ``coarse`` (reproducible, independent of the batch).
@@ -392,8 +399,9 @@ class DiffusionRefiner(nn.Module):
         N = self.n_steps
         if noise is not None and (deterministic or generator is not None):
             raise ValueError("noise= replaces the random draws: pass it with deterministic=False and no generator.")
-        if noise is not None and tuple(noise.shape) != (N, *coarse.shape):
-            raise ValueError(f"noise must have shape (N, B, A) = {(N, *coarse.shape)}, got {tuple(noise.shape)}.")
+        shape = (coarse.shape[0], self.act_dim)  # (B, A): the condition may be wider than an action
+        if noise is not None and tuple(noise.shape) != (N, *shape):
+            raise ValueError(f"noise must have shape (N, B, A) = {(N, *shape)}, got {tuple(noise.shape)}.")
         # The condition of every step, and its adaLN modulations, in one batched call each:
         # (N, B, H) -> N tensors (B, H), one per step.
         c_all = self.model.cond_embed.all_steps(self.steps, coarse)
@@ -401,11 +409,11 @@ class DiffusionRefiner(nn.Module):
         # per_layer[layer][part][idx]: a layer's (shift, 1 + scale[, gate]) at step idx (empty without adaLN)
         per_layer = [[t.unbind(0) for t in mod] for mod in self.model.modulations(c_all)]
         if deterministic:
-            a = torch.zeros_like(coarse)
+            a = coarse.new_zeros(shape)
         else:
             # z[0] starts the chain; z[idx] (idx = 1..N-1) is added after reverse step idx.
             if noise is None:
-                noise = torch.randn((N, *coarse.shape), generator=generator, device=coarse.device, dtype=coarse.dtype)
+                noise = torch.randn((N, *shape), generator=generator, device=coarse.device, dtype=coarse.dtype)
             z = noise
             a = z[0]
         for idx in reversed(range(N)):

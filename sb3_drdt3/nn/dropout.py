@@ -39,7 +39,8 @@ class Dropout(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.p == 0.0:
             return x
-        if x.device.type != "cpu":
+        if x.device.type != "cpu" or torch.compiler.is_compiling():
+            # (compiled: inductor draws the mask inside its fused kernel, cheaper than either mask)
             return F.dropout(x, self.p, training=True)
         p_drop = round(self.p * _LEVELS) / _LEVELS  # the probability the mask really has
         return x * dropout_mask(x.shape, self.p, x.device) * (1.0 / (1.0 - p_drop))

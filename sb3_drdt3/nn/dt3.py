@@ -25,6 +25,8 @@ class DT3(nn.Module):
         sequence_model: ``"attention_ttt"`` (DT3/DRDT3), ``"gpt"`` (DT), ``"attention_mamba"``.
         ttt_mini_batch_size: TTT chunk size; ``None`` = ``3 * context_len`` (the whole context is
             one chunk).
+        ttt_n_heads: TTT heads (``None``: as many as the attention's ``n_heads``; the TTT head dim
+            ``embed_dim / ttt_n_heads`` sets the inner model's size and its learning-rate scale ``1/d``).
         max_timestep: size of the timestep table; larger timesteps are clamped to
             ``max_timestep - 1`` (and negative ones to 0).
 
@@ -45,6 +47,7 @@ class DT3(nn.Module):
         ttt_inner: str = "ln_residual",
         ttt_mini_batch_size: int | None = None,
         ttt_base_lr: float = 1.0,
+        ttt_n_heads: int | None = None,
     ) -> None:
         super().__init__()
         if sequence_model not in SEQUENCE_MODELS:
@@ -70,6 +73,7 @@ class DT3(nn.Module):
                 "mini_batch_size": ttt_mini_batch_size or 3 * context_len,
                 "inner": ttt_inner,
                 "base_lr": ttt_base_lr,
+                "n_heads": ttt_n_heads or n_heads,
             }
             blocks = [AttentionTTTBlock(embed_dim, n_heads, dropout, ttt_kwargs) for _ in range(n_layers)]
         elif sequence_model == "gpt":
@@ -122,10 +126,12 @@ class DT3(nn.Module):
         timesteps: torch.Tensor,
         mask: torch.Tensor | None = None,
         last_only: bool = False,
-    ) -> torch.Tensor:
+        return_hidden: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """states (B,K,obs_dim), actions (B,K,act_dim) in [-1,1], returns_to_go (B,K), timesteps (B,K)
         long, mask (B,K) bool (True = real step; left padding) -> coarse actions (B,K,act_dim) in [-1,1],
         or with ``last_only`` only the newest step's (B,act_dim) (acting: the head runs on one token).
+        ``return_hidden``: also return the normalised hidden state the head reads, (B,K,D) or (B,D).
         """
         B, K = states.shape[:2]
         token_mask = None if mask is None else mask.bool().repeat_interleave(3, dim=1)  # (B,3K)
@@ -133,7 +139,9 @@ class DT3(nn.Module):
         for block in self.blocks:
             h = block(h, token_mask)
         h_state = h.reshape(B, K, 3, self.embed_dim)[:, -1 if last_only else slice(None), 1]  # state tokens
-        return torch.tanh(self.action_head(self.ln_f(h_state)))
+        h_state = self.ln_f(h_state)
+        actions = torch.tanh(self.action_head(h_state))
+        return (actions, h_state) if return_hidden else actions
 
     def num_parameters(self, trainable_only: bool = True) -> int:
         return num_parameters(self, trainable_only)
