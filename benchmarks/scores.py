@@ -233,71 +233,12 @@ def run_ours(spec: dict) -> dict:
 
 # ---------------------------------------------------------------------------------------- BC
 def run_bc(spec: dict) -> dict:
-    import torch as th
-    from torch import nn
+    sys.path.insert(0, str(ROOT))
+    from bc import run_bc as train_and_evaluate
 
-    from sb3_drdt3.data import load_trajectories
-
-    th.set_num_threads(spec["threads"])
-    th.manual_seed(spec["seed"])
-    gen = np.random.default_rng(spec["seed"])
-    t0 = time.perf_counter()
-    buf = load_trajectories(DATASETS[spec["dataset"]], seed=spec["seed"])
-    obs = th.as_tensor((buf.observations - buf.obs_mean) / buf.obs_std)
-    low, high = buf.action_low, buf.action_high
-    act = th.as_tensor(2.0 * (buf.actions - low) / (high - low) - 1.0).clamp(-1, 1)
-    load_s = time.perf_counter() - t0
-    net = nn.Sequential(nn.Linear(buf.obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(),
-                        nn.Linear(256, buf.act_dim), nn.Tanh())
-    opt = th.optim.Adam(net.parameters(), lr=spec["learning_rate"])
-    every = max(1, spec["steps"] // 20)
-    curve = []
-    t0 = time.perf_counter()
-    for step in range(1, spec["steps"] + 1):
-        idx = th.as_tensor(gen.integers(0, len(obs), spec["batch_size"]))
-        loss = (net(obs[idx]) - act[idx]).square().mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % every == 0 or step == 1:
-            curve.append({"step": step, "loss": loss.item()})
-    train_s = time.perf_counter() - t0
-
-    n_envs = min(spec["eval_episodes"], 10)
-    venv = make_eval_env(n_envs, spec["eval_seed"])
-    mean, std = buf.obs_mean, buf.obs_std
-    returns, lengths = [], []
-    t0 = time.perf_counter()
-    net.eval()
-    while len(returns) < spec["eval_episodes"]:
-        # One episode per env per round (like evaluate_policy's even split).
-        o = venv.reset()
-        running = np.zeros(n_envs)
-        steps = np.zeros(n_envs, dtype=int)
-        alive = np.ones(n_envs, dtype=bool)
-        while alive.any():
-            with th.inference_mode():
-                a = net(th.as_tensor(((o - mean) / std).astype(np.float32))).numpy()
-            a = low + 0.5 * (a + 1.0) * (high - low)
-            o, r, done, _ = venv.step(a)
-            running += r * alive
-            steps += alive
-            for i in np.flatnonzero(done & alive):
-                alive[i] = False
-                if len(returns) < spec["eval_episodes"]:
-                    returns.append(float(running[i]))
-                    lengths.append(int(steps[i]))
-    eval_s = time.perf_counter() - t0
-    return {
-        "returns": returns,
-        "lengths": lengths,
-        "normalization": "D4RL constants for hopper",
-        "load_s": load_s,
-        "train_s": train_s,
-        "eval_s": eval_s,
-        "n_params": sum(p.numel() for p in net.parameters()),
-        "losses": curve,
-    }
+    record = train_and_evaluate(spec, DATASETS[spec["dataset"]], make_eval_env)
+    record.pop("curve")  # one evaluation, at the end: the record's returns
+    return record
 
 
 # ---------------------------------------------------------------------------------------- peers
@@ -387,7 +328,8 @@ def key(run: dict) -> tuple:
 
 
 def write_table(runs: list[dict], md_path: Path) -> None:
-    ok = [r for r in runs if "error" not in r]
+    # (records of benchmarks/study.py share scores.json; study.py writes their tables)
+    ok = [r for r in runs if "error" not in r and "study" not in r]
     datasets = [d for d in DATASETS if any(r["dataset"] == d for r in ok)]
     algos = [a for a in ALGOS if any(r["algo"] == a for r in ok)]
     budgets = sorted({(r["steps"], r["batch_size"], r["eval_episodes"], r["target_return"]) for r in ok})

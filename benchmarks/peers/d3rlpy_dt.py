@@ -195,19 +195,29 @@ def run_score(args) -> dict:
     algo = make_algo(args)
     is_transformer = args.algo == "dt"
     build(algo, dataset, is_transformer)
-    losses = []
+    losses, curve = [], []
+    train_s = eval_s = 0.0
     t0 = time.perf_counter()
     for step in range(args.steps):
         loss = one_step(algo, dataset, args.batch_size, args, is_transformer)
         if step % max(1, args.steps // 20) == 0 or step == args.steps - 1:
             losses.append({"step": step + 1, **{k: float(v) for k, v in loss.items()}})
-    train_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
+        if args.eval_every and (step + 1) % args.eval_every == 0 and step + 1 < args.steps:
+            train_s += time.perf_counter() - t0
+            e0 = time.perf_counter()
+            r, _ = evaluate(algo, args)
+            eval_s += time.perf_counter() - e0
+            curve.append({"step": step + 1, "returns": r})
+            t0 = time.perf_counter()
+    train_s += time.perf_counter() - t0
+    e0 = time.perf_counter()
     returns, lengths = evaluate(algo, args)
-    eval_s = time.perf_counter() - t0
+    eval_s += time.perf_counter() - e0
+    curve.append({"step": args.steps, "returns": returns})
     return {
         "returns": returns,
         "lengths": lengths,
+        "curve": curve,
         "train_s": train_s,
         "eval_s": eval_s,
         "losses": losses,
@@ -230,6 +240,7 @@ def main() -> None:
     parser.add_argument("--predict-iters", type=int, default=300)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--eval-every", type=int, default=0, help="also evaluate every this many steps (curve)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=10_000)

@@ -1,0 +1,462 @@
+"""The score study: learning curves of DT, DT3, DRDT3 (and variants), BC and d3rlpy peers on Hopper.
+
+Every run of a grid gets the SAME budget (``steps`` gradient steps at batch ``batch_size``), data,
+evaluation (``eval_episodes`` episodes on Hopper-v5 every ``eval_every`` steps, episode ``i`` reset
+with seed ``eval_seed + i``) and target-return rule: return-conditioned methods start from
+``eta x`` the dataset's best episode return (the paper's rule), the same ``eta`` for all. Seed-0
+runs of return-conditioned methods also evaluate their final model at every ``ETA_GRID`` target
+(the target-return sweep: returned vs asked).
+
+Runs are resumable: ours save a checkpoint (model, optimizer, RNG) after every evaluation in
+``benchmarks/runs/study/<grid>/<run>/`` (gitignored) and continue from it (bit-exact) when the
+study is started again; BC and the d3rlpy peers are short and rerun from scratch. Every finished
+run is appended to ``results/scores.json`` at once (with ``"study": <grid>``), and the grid's
+tables (``results/study_<grid>.md``) and plots (``results/study_<grid>_*.png``) are rewritten;
+``--commit`` also commits them, so a study longer than one session loses nothing.
+
+Grids (``--grid``):
+
+- ``heads``: DT3 with 1/2/4/8 attention (and TTT) heads, 5000 steps, seeds 0-1, hopper-medium;
+- ``main``: the 20,000-step study of DT, DT3, DRDT3, the options, BC, d3rlpy DT and IQL on
+  hopper-medium / -medium-replay / -medium-expert, in priority order (seed 0 first).
+
+Usage::
+
+    OMP_NUM_THREADS=1 nohup python benchmarks/study.py --grid main --jobs 2 --commit > benchmarks/results/study_main.log 2>&1 &
+    python benchmarks/study.py --grid main --table-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from multiprocessing import get_context
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+
+from scores import DATASETS, PEER_PYTHON, _commit, load_runs, make_eval_env, normalise, save_runs  # noqa: E402
+
+RESULTS = ROOT / "results"
+RUNS = ROOT / "runs" / "study"
+ETA_GRID = (0.5, 0.75, 1.0, 1.25, 1.5)
+ETA = 1.0  # the target-return rule of every curve: ETA x the best dataset return
+
+# name -> (class, algorithm kwargs, policy kwargs). Library defaults unless a variant says otherwise.
+VARIANTS: dict[str, tuple[str, dict, dict]] = {
+    "dt": ("DT", {}, {}),
+    "dt3": ("DT3", {}, {}),
+    "drdt3": ("DRDT3", {}, {}),
+    "drdt3_stopgrad": ("DRDT3", {"refiner_stop_gradient": True}, {}),
+    "drdt3_state": ("DRDT3", {}, {"refiner_condition": "coarse_state"}),
+    "drdt3_hidden": ("DRDT3", {}, {"refiner_condition": "coarse_hidden"}),
+    "drdt3_fp32": ("DRDT3", {"precision": "fp32"}, {}),
+    **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
+}
+PEERS = ("d3rlpy_dt", "d3rlpy_iql")
+RETURN_CONDITIONED = (*VARIANTS, "d3rlpy_dt")
+LABELS = {
+    "dt": "DT", "dt3": "DT3", "drdt3": "DRDT3 (paper recipe)", "drdt3_stopgrad": "DRDT3, stop-gradient",
+    "drdt3_state": "DRDT3, refiner sees the state", "drdt3_hidden": "DRDT3, refiner sees DT3's hidden state",
+    "drdt3_fp32": "DRDT3 in fp32", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
+    **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
+}
+
+_HM, _HMR, _HME = "hopper-medium", "hopper-medium-replay", "hopper-medium-expert"
+GRIDS: dict[str, dict] = {
+    "heads": dict(steps=5000, eval_every=2500, runs=[
+        (algo, _HM, seed) for seed in (0, 1) for algo in ("dt3_h1", "dt3_h2", "dt3_h4", "dt3_h8")]),
+    "main": dict(steps=20_000, eval_every=2000, runs=[
+        # priority order: seed 0 of the three models first, then the cheap baselines, then seeds 1-2
+        *[(a, _HM, 0) for a in ("dt", "drdt3", "dt3", "bc", "d3rlpy_iql")],
+        *[(a, _HMR, 0) for a in ("dt", "drdt3", "dt3", "bc", "d3rlpy_iql")],
+        *[(a, _HME, 0) for a in ("dt", "drdt3", "dt3", "bc", "d3rlpy_iql")],
+        *[(a, ds, s) for s in (1, 2) for ds in (_HM, _HMR) for a in ("dt", "drdt3", "dt3")],
+        *[(a, ds, 0) for ds in (_HM, _HMR, _HME) for a in ("d3rlpy_dt",)],
+        *[(a, _HM, s) for s in (0, 1, 2) for a in ("drdt3_stopgrad", "drdt3_state")],
+    ]),
+}
+
+
+def best_return(dataset: str) -> float:
+    from sb3_drdt3.data import load_trajectories
+
+    return float(np.max(load_trajectories(DATASETS[dataset]).episode_returns))
+
+
+def run_dir(spec: dict) -> Path:
+    return RUNS / spec["study"] / f"{spec['algo']}__{spec['dataset']}__s{spec['seed']}"
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+
+
+# ---------------------------------------------------------------------------------------- ours
+def _window_diagnostics(model, n: int = 4096) -> dict:
+    """Action MSE (in [-1, 1] units) of the coarse and the refined actions on fixed dataset windows."""
+    import torch as th
+
+    buf = model.setup_dataset() if hasattr(model, "setup_dataset") else model._get_buffer()
+    batch = buf.sample(n, model.context_len, rng=np.random.default_rng(12345))
+    policy = model.policy
+    policy.set_training_mode(False)
+    with th.inference_mode():
+        states, actions, rtg, ts, mask = policy.batch_to_tensors(batch)
+        coarse = policy.coarse_actions(states, actions, rtg, ts, mask)[:, -1]
+        out = {"coarse_mse": float((coarse - actions[:, -1]).square().mean())}
+        if policy.refiner is not None:
+            refined = policy.act(states, actions, rtg, ts, mask, deterministic=True)
+            out["refined_mse"] = float((refined - actions[:, -1]).square().mean())
+    return out
+
+
+def _evaluate(model, spec: dict, target: float) -> list[float]:
+    from sb3_drdt3.evaluation import evaluate
+
+    env = make_eval_env(min(spec["eval_episodes"], 10), spec["eval_seed"])
+    return evaluate(model, env, spec["eval_episodes"], target_returns=[target])[0].returns.tolist()
+
+
+def run_ours(spec: dict) -> dict:
+    import gymnasium as gym
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    import sb3_drdt3
+
+    th.set_num_threads(spec["threads"])
+    cls_name, algo_kwargs, policy_kwargs = VARIANTS[spec["algo"]]
+    algo_kwargs = {"precision": spec["precision"], **algo_kwargs}
+    cls = getattr(sb3_drdt3, cls_name)
+    folder = run_dir(spec)
+    folder.mkdir(parents=True, exist_ok=True)
+    ckpt, progress_path = folder / "model.zip", folder / "progress.json"
+    dataset = DATASETS[spec["dataset"]]
+    progress = json.loads(progress_path.read_text()) if progress_path.exists() and ckpt.exists() else None
+    if progress is not None:
+        model = cls.load(ckpt, env=gym.make("Hopper-v5"), dataset=dataset, device="cpu")
+        print(f"resuming {folder.name} at step {model.num_timesteps}", flush=True)
+    else:
+        progress = {"curve": [], "train_s": 0.0, "eval_s": 0.0, "losses": []}
+        model = cls(
+            "MlpSeqPolicy", gym.make("Hopper-v5"), dataset=dataset, batch_size=spec["batch_size"],
+            context_len=spec["context_len"], learning_rate=spec["learning_rate"],
+            warmup_steps=spec["warmup_steps"], seed=spec["seed"], target_return=spec["target_return"],
+            device="cpu", policy_kwargs=policy_kwargs or None, **algo_kwargs,
+        )
+
+    class Evaluator(BaseCallback):
+        """Every ``eval_every`` steps: evaluate, record the diagnostics, checkpoint."""
+
+        def _on_training_start(self) -> None:
+            self.t0 = time.perf_counter()
+
+        def _on_step(self) -> bool:
+            step = self.model.num_timesteps
+            if step % max(1, spec["steps"] // 40) == 0:
+                progress["losses"].append({"step": step, **{k: float(v) for k, v in self.locals["losses"].items()}})
+            if step % spec["eval_every"] and step != spec["steps"]:
+                return True
+            progress["train_s"] += time.perf_counter() - self.t0
+            e0 = time.perf_counter()
+            returns = _evaluate(self.model, spec, spec["target_return"])
+            point = {"step": step, "returns": returns, "normalized_mean": float(normalise(returns).mean()),
+                     **_window_diagnostics(self.model)}
+            progress["curve"].append(point)
+            progress["eval_s"] += time.perf_counter() - e0
+            self.model.save(ckpt)
+            _write_json(progress_path, progress)
+            print(f"{time.strftime('%H:%M:%S')} {folder.name} step {step}: norm {point['normalized_mean']:.1f} "
+                  f"coarse MSE {point['coarse_mse']:.4f}", flush=True)
+            self.t0 = time.perf_counter()
+            return True
+
+    remaining = spec["steps"] - model.num_timesteps
+    if remaining > 0:
+        model.learn(remaining, callback=Evaluator(), log_interval=0, reset_num_timesteps=model.num_timesteps == 0)
+    record = {"curve": progress["curve"], "train_s": progress["train_s"], "eval_s": progress["eval_s"],
+              "losses": progress["losses"], "n_params": sum(p.numel() for p in model.policy.parameters()),
+              "returns": progress["curve"][-1]["returns"]}
+    if spec["seed"] == 0:
+        best = spec["target_return"] / spec["eta"]
+        record["target_sweep"] = [{"eta": eta, "target": eta * best, "returns": _evaluate(model, spec, eta * best)}
+                                  for eta in ETA_GRID]
+    return record
+
+
+# ---------------------------------------------------------------------------------------- BC, peers
+def run_bc(spec: dict) -> dict:
+    from bc import run_bc as train_and_evaluate
+
+    return train_and_evaluate(spec, DATASETS[spec["dataset"]], make_eval_env, eval_every=spec["eval_every"])
+
+
+def run_peer(spec: dict) -> dict:
+    sys.path.insert(0, str(ROOT / "peers"))
+    from export import export
+
+    if not PEER_PYTHON.exists():
+        raise RuntimeError(f"{PEER_PYTHON} missing: see benchmarks/README.md to create d3rlpy's venv")
+    npz = export(DATASETS[spec["dataset"]])
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out.json"
+        cmd = [
+            str(PEER_PYTHON), str(ROOT / "peers" / "d3rlpy_dt.py"), "--mode", "score",
+            "--algo", spec["algo"].removeprefix("d3rlpy_"), "--npz", str(npz), "--out", str(out),
+            "--steps", str(spec["steps"]), "--batch-size", str(spec["batch_size"]), "--seed", str(spec["seed"]),
+            "--eval-episodes", str(spec["eval_episodes"]), "--eval-seed", str(spec["eval_seed"]),
+            "--eval-every", str(spec["eval_every"]), "--target-return", str(spec["target_return"]),
+            "--context-len", str(spec["context_len"]), "--learning-rate", str(spec["learning_rate"]),
+            "--warmup-steps", str(spec["warmup_steps"]), "--threads", str(spec["threads"]),
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
+        if proc.returncode != 0:
+            raise RuntimeError(f"d3rlpy peer failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+        return json.loads(out.read_text())
+
+
+def run_one(spec: dict) -> dict:
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    commit = _commit()
+    load_before = os.getloadavg()
+    t0 = time.perf_counter()
+    try:
+        if spec["algo"] in VARIANTS:
+            body = run_ours(spec)
+        elif spec["algo"] == "bc":
+            body = run_bc(spec)
+        else:
+            body = run_peer(spec)
+    except Exception:  # a failed run is recorded, not lost
+        return {**spec, "started_at": started, "error": traceback.format_exc()[-4000:]}
+    for point in body["curve"]:
+        point.setdefault("normalized_mean", float(normalise(point["returns"]).mean()))
+    for point in body.get("target_sweep", []):
+        point["normalized_mean"] = float(normalise(point["returns"]).mean())
+    last = normalise(body["returns"])
+    best = max(body["curve"], key=lambda p: p["normalized_mean"])
+    return {
+        **spec,
+        "budget": {"steps": spec["steps"], "batch_size": spec["batch_size"]},
+        "commit": commit,
+        "started_at": started,
+        "wall_s": time.perf_counter() - t0,
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg(),
+        "mean_return": float(np.mean(body["returns"])),
+        "normalized_mean": float(last.mean()),  # the LAST checkpoint's score
+        "normalized_std": float(last.std()),
+        "best_normalized_mean": best["normalized_mean"],  # the BEST checkpoint's score (of the curve)
+        "best_step": best["step"],
+        "normalization": "D4RL constants for hopper",
+        **body,
+    }
+
+
+# ---------------------------------------------------------------------------------------- store, report
+def key(run: dict) -> tuple:
+    return (run.get("study"), run["algo"], run["dataset"], run["seed"], run["steps"], run["batch_size"])
+
+
+def append_run(path: Path, rec: dict) -> list[dict]:
+    """Add ``rec`` to the JSON store under a file lock (several studies may write one file)."""
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        runs = [r for r in load_runs(path) if key(r) != key(rec)] + [rec]
+        save_runs(path, runs)
+    return runs
+
+
+def _per_seed(runs: list[dict], algo: str, dataset: str) -> list[dict]:
+    return sorted((r for r in runs if r["algo"] == algo and r["dataset"] == dataset), key=lambda r: r["seed"])
+
+
+def _fmt(values: list[float]) -> str:
+    if not values:
+        return "—"
+    if len(values) == 1:
+        return f"{values[0]:.1f} (1 seed)"
+    return f"{np.mean(values):.1f} ± {np.std(values):.1f} ({len(values)} seeds)"
+
+
+def write_report(runs: list[dict], grid: str) -> None:
+    """``results/study_<grid>.md`` and the plots, from the grid's finished runs."""
+    sel = [r for r in runs if r.get("study") == grid and "error" not in r]
+    if not sel:
+        return
+    cfg = GRIDS[grid]
+    datasets = [d for d in DATASETS if any(r["dataset"] == d for r in sel)]
+    order = list(dict.fromkeys(a for a, _, _ in cfg["runs"]))
+    algos = [a for a in order if any(r["algo"] == a for r in sel)]
+    r0 = sel[0]
+    lines = [
+        f"# Score study `{grid}`", "",
+        f"Budget: **{cfg['steps']} gradient steps at batch {r0['batch_size']}** for every algorithm, evaluated every "
+        f"{cfg['eval_every']} steps on {r0['eval_episodes']} Hopper-v5 episodes (reset seeds {r0['eval_seed']}+i, the same "
+        f"for all). Return-conditioned methods start from {ETA:g} x the dataset's best episode return (the paper's "
+        f"rule, the same eta for all). sb3_drdt3 runs: precision `{r0.get('precision', 'fp32')}`, lr "
+        f"{r0['learning_rate']:g}, warm-up {r0['warmup_steps']}, K={r0['context_len']}, library defaults otherwise. "
+        "D4RL-normalised. **last** = the final checkpoint's score, **best** = the best evaluation of the curve "
+        "(what most of the literature reports); cells are mean ± std over seeds of the per-seed means.", "",
+    ]
+    for title, field in (("Last checkpoint", "normalized_mean"), ("Best checkpoint", "best_normalized_mean")):
+        lines += [f"## {title}", "", "| algorithm | " + " | ".join(datasets) + " |", "|---|" + "---|" * len(datasets)]
+        for algo in algos:
+            cells = [_fmt([r[field] for r in _per_seed(sel, algo, ds)]) for ds in datasets]
+            lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    ours = [a for a in algos if a in VARIANTS]
+    if ours:
+        lines += ["## Action error at the last checkpoint (MSE vs the dataset's actions on 4096 fixed windows, [-1, 1] units)",
+                  "", "| algorithm | dataset | seeds | coarse MSE | refined MSE | curve (normalised, per eval) |",
+                  "|---|---|---|---|---|---|"]
+        for algo in ours:
+            for ds in datasets:
+                rs = _per_seed(sel, algo, ds)
+                if not rs:
+                    continue
+                coarse = np.mean([r["curve"][-1]["coarse_mse"] for r in rs])
+                refined = [r["curve"][-1]["refined_mse"] for r in rs if "refined_mse" in r["curve"][-1]]
+                curve = np.mean([[p["normalized_mean"] for p in r["curve"]] for r in rs], axis=0)
+                lines.append(f"| {LABELS.get(algo, algo)} | {ds} | {len(rs)} | {coarse:.4f} | "
+                             + (f"{np.mean(refined):.4f}" if refined else "—") + " | "
+                             + " ".join(f"{v:.0f}" for v in curve) + " |")
+        lines.append("")
+    sweeps = [r for r in sel if r.get("target_sweep")]
+    if sweeps:
+        lines += ["## Target-return sweep (seed 0, last checkpoint): normalised return per eta", "",
+                  "| algorithm | dataset | " + " | ".join(f"eta {e:g}" for e in ETA_GRID) + " |",
+                  "|---|---|" + "---|" * len(ETA_GRID)]
+        for r in sweeps:
+            lines.append(f"| {LABELS.get(r['algo'], r['algo'])} | {r['dataset']} | "
+                         + " | ".join(f"{p['normalized_mean']:.1f}" for p in r["target_sweep"]) + " |")
+        lines.append("")
+    lines += ["Runs (commit, wall time): " + "; ".join(
+        f"{r['algo']}/{r['dataset']}/s{r['seed']} {r['commit']} {r['wall_s'] / 60:.0f} min" for r in sel), "",
+        f"Generated by `benchmarks/study.py --grid {grid}` from `scores.json`."]
+    (RESULTS / f"study_{grid}.md").write_text("\n".join(lines) + "\n")
+    _plots(sel, grid, datasets, algos)
+
+
+def _plots(sel: list[dict], grid: str, datasets: list[str], algos: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for ds in datasets:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for algo in algos:
+            rs = _per_seed(sel, algo, ds)
+            if not rs:
+                continue
+            steps = [p["step"] for p in rs[0]["curve"]]
+            ys = np.array([[p["normalized_mean"] for p in r["curve"]] for r in rs if len(r["curve"]) == len(steps)])
+            mean = ys.mean(axis=0)
+            ax.plot(steps, mean, marker="o", ms=3, label=f"{LABELS.get(algo, algo)} ({len(ys)} seed{'s' * (len(ys) > 1)})")
+            if len(ys) > 1:
+                ax.fill_between(steps, ys.min(axis=0), ys.max(axis=0), alpha=0.15)
+        ax.set(xlabel="gradient steps (batch 256)", ylabel="D4RL-normalised return", title=f"{ds}: mean, band = min-max over seeds")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(RESULTS / f"study_{grid}_{ds}_curves.png", dpi=110)
+        plt.close(fig)
+        sweeps = [r for r in sel if r["dataset"] == ds and r.get("target_sweep")]
+        if sweeps:
+            fig, ax = plt.subplots(figsize=(6, 4.5))
+            for r in sweeps:
+                asked = [p["target"] for p in r["target_sweep"]]
+                got = [float(np.mean(p["returns"])) for p in r["target_sweep"]]
+                ax.plot(asked, got, marker="o", label=LABELS.get(r["algo"], r["algo"]))
+            lim = max(max(p["target"] for r in sweeps for p in r["target_sweep"]), 1.0)
+            ax.plot([0, lim], [0, lim], "k:", lw=1, label="returned = asked")
+            ax.set(xlabel="target return asked", ylabel="mean return (10 episodes)", title=f"{ds}: target-return sweep")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            fig.savefig(RESULTS / f"study_{grid}_{ds}_target_sweep.png", dpi=110)
+            plt.close(fig)
+
+
+def git_commit(message: str) -> None:
+    paths = [str(p) for p in [RESULTS / "scores.json", *RESULTS.glob("study_*.md"), *RESULTS.glob("study_*.png")]]
+    for _ in range(10):
+        subprocess.run(["git", "add", "--", *paths], cwd=ROOT, capture_output=True)
+        proc = subprocess.run(["git", "commit", "-q", "-m", message, "--", *paths], cwd=ROOT, capture_output=True, text=True)
+        if proc.returncode == 0 or "nothing to commit" in proc.stdout + proc.stderr:
+            return
+        time.sleep(3)  # another git process holds the index lock
+    print(f"git commit failed: {proc.stderr.strip()}", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--grid", choices=list(GRIDS), required=True)
+    parser.add_argument("--only", nargs="+", help="run only these algorithms of the grid")
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--eval-seed", type=int, default=10_000)
+    parser.add_argument("--learning-rate", type=float, default=3e-4)
+    parser.add_argument("--context-len", type=int, default=6)
+    parser.add_argument("--precision", choices=["fp32", "bf16"], default="bf16", help="sb3_drdt3's training path")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=RESULTS / "scores.json")
+    parser.add_argument("--commit", action="store_true", help="git-commit the results after every finished run")
+    parser.add_argument("--table-only", action="store_true")
+    args = parser.parse_args()
+
+    cfg = GRIDS[args.grid]
+    if args.table_only:
+        write_report(load_runs(args.out), args.grid)
+        return
+    best = {ds: best_return(ds) for ds in {ds for _, ds, _ in cfg["runs"]}}
+    specs = [
+        dict(study=args.grid, algo=algo, dataset=ds, seed=seed, steps=cfg["steps"], eval_every=cfg["eval_every"],
+             batch_size=args.batch_size, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, eta=ETA,
+             target_return=ETA * best[ds], learning_rate=args.learning_rate, warmup_steps=cfg["steps"] // 10,
+             context_len=args.context_len, precision=args.precision, threads=args.threads)
+        for algo, ds, seed in cfg["runs"] if not args.only or algo in args.only
+    ]
+    done = {key(r) for r in load_runs(args.out) if "error" not in r}
+    specs = [s for s in specs if key(s) not in done]
+    print(f"{len(specs)} runs to do, {args.jobs} at a time", flush=True)
+    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
+        pending = {pool.submit(run_one, s) for s in specs}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                rec = fut.result()
+                runs = append_run(args.out, rec)
+                write_report(runs, args.grid)
+                name = f"{rec['algo']} {rec['dataset']} seed {rec['seed']}"
+                if "error" in rec:
+                    print(f"FAILED {name}:\n{rec['error']}", flush=True)
+                    continue
+                print(f"{time.strftime('%H:%M:%S')} DONE {name}: last {rec['normalized_mean']:.1f}, best "
+                      f"{rec['best_normalized_mean']:.1f} at {rec['best_step']} (train {rec['train_s'] / 60:.0f} min)",
+                      flush=True)
+                if args.commit:
+                    git_commit(f"benchmarks: study {args.grid}: {name} (last {rec['normalized_mean']:.1f}, "
+                               f"best {rec['best_normalized_mean']:.1f})")
+
+
+if __name__ == "__main__":
+    main()
