@@ -43,7 +43,10 @@ class Dropout(nn.Module):
             # (compiled: inductor draws the mask inside its fused kernel, cheaper than either mask)
             return F.dropout(x, self.p, training=True)
         p_drop = round(self.p * _LEVELS) / _LEVELS  # the probability the mask really has
-        return x * dropout_mask(x.shape, self.p, x.device) * (1.0 / (1.0 - p_drop))
+        # The mask becomes the scale tensor (0 or 1/(1-p)) in x's dtype first: a bool * float product
+        # takes torch's slow mixed-dtype path, forward and backward (2.4x the cost of the whole layer).
+        scale = dropout_mask(x.shape, self.p, x.device).to(x.dtype).mul_(1.0 / (1.0 - p_drop))
+        return x * scale
 
     def extra_repr(self) -> str:
         return f"p={self.p}"
