@@ -1,8 +1,10 @@
 """rl-zoo3 integration (sb3_drdt3.zoo, python -m sb3_drdt3.train / enjoy, zoo_hyperparams/*.yml).
 
 Every run uses a tiny local Minari dataset (no network) and a tiny model: a few dozen gradient steps
-at batch 16. Subprocesses run with OMP_NUM_THREADS=1. The PostgreSQL test runs when
-DRDT3_TEST_POSTGRES_URL is set (.ci/run starts a server and sets it) and is skipped otherwise.
+at batch 16. Subprocesses run with OMP_NUM_THREADS=1. The PostgreSQL test uses the server at
+DRDT3_TEST_POSTGRES_URL when it is set (.ci/run starts one and sets it); otherwise it starts a
+throwaway server of its own when PostgreSQL's server binaries (initdb, pg_ctl) are installed, and is
+skipped when they are not.
 """
 
 from __future__ import annotations
@@ -12,9 +14,14 @@ import copy
 import inspect
 import json
 import os
+import pwd
+import shutil
+import socket as socketlib
 import subprocess
 import sys
+import tempfile
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +67,7 @@ REMOTE_IDS = {
 # Top-level YAML keys rl-zoo (or sb3_drdt3.zoo) consumes; the others are constructor arguments.
 ZOO_KEYS = {
     "n_timesteps", "policy", "policy_kwargs", "env_kwargs", "eval_env_kwargs", "env_wrapper",
-    "vec_env_wrapper", "callback", "n_envs", "monitor_kwargs", "search_space",
+    "vec_env_wrapper", "callback", "n_envs", "monitor_kwargs", "search_space", "env_from_dataset", "eval_maze",
 }
 PENDULUM_ID = "local/pendulum/random-v0"
 TINY_POLICY = {"embed_dim": 32, "n_heads": 2}
@@ -115,6 +122,54 @@ def feedback_wrappers(venv: Any) -> list[type]:
     return chain
 
 
+def flat_params(model: DRDT3) -> th.Tensor:
+    return th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+
+class HandFlattened(gym.ObservationWrapper):
+    """A Dict-observation env seen as a Box: the leaves concatenated in sb3_drdt3's documented order
+    (``observation``, ``desired_goal``, then the other keys sorted), written out here."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        keys = list(env.observation_space.spaces)
+        self.keys = [k for k in ("observation", "desired_goal") if k in keys] + sorted(
+            k for k in keys if k not in ("observation", "desired_goal")
+        )
+        leaves = [env.observation_space[k] for k in self.keys]
+        low = np.concatenate([leaf.low.ravel() for leaf in leaves]).astype(np.float32)
+        high = np.concatenate([leaf.high.ravel() for leaf in leaves]).astype(np.float32)
+        self.observation_space = gym.spaces.Box(low, high, dtype=np.float32)
+
+    def observation(self, obs: dict) -> np.ndarray:
+        return np.concatenate([np.asarray(obs[k], np.float32).ravel() for k in self.keys])
+
+
+def check_dict_predict_equals_box_predict(model: DRDT3, make_env: Any, n_steps: int = 12) -> None:
+    """The Dict-observation model and a Box-observation copy with its weights, on the hand-flattened
+    observations of the same env and seed, take the same actions."""
+    box = DRDT3(
+        "MlpSeqPolicy", HandFlattened(make_env()), context_len=model.context_len, refiner=model.refiner,
+        n_diffusion_steps=model.n_diffusion_steps, return_scale=model.return_scale,
+        policy_kwargs=dict(model.policy_kwargs),
+    )
+    box.policy.load_state_dict(model.policy.state_dict())
+    actions = {}
+    for name, agent, env in (("dict", model, make_env()), ("box", box, HandFlattened(make_env()))):
+        obs, _ = env.reset(seed=3)
+        state, start, reward, taken = None, np.array([True]), np.zeros(1), []
+        for _ in range(n_steps):
+            batch = {k: v[None] for k, v in obs.items()} if isinstance(obs, dict) else obs[None]
+            action, state = agent.predict(batch, state, start, deterministic=True, rewards=reward)
+            taken.append(action[0])
+            obs, r, terminated, truncated, _ = env.step(action[0])
+            reward, start = np.array([r]), np.array([terminated or truncated])
+            if terminated or truncated:
+                obs, _ = env.reset()
+        actions[name] = np.array(taken)
+    np.testing.assert_allclose(actions["dict"], actions["box"], rtol=0, atol=1e-6)
+
+
 def subprocess_env() -> dict[str, str]:
     """The test's environment (MINARI_DATASETS_PATH included), one thread, this checkout importable."""
     path = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
@@ -167,14 +222,16 @@ def test_yaml_files_parse_and_name_existing_envs_and_datasets() -> None:
 def test_paper_yaml_entries(name: str) -> None:
     entries = yaml.safe_load((HYPERPARAMS / f"{name}.yml").read_text())
     assert {env_id: entry["dataset"] for env_id, entry in entries.items()} == PAPER_ENTRIES
-    targets = {"Hopper-v5": 3600, "Walker2d-v5": 5000, "HalfCheetah-v5": 12000, "AntMaze_UMaze-v4": 1.0}
+    targets = {"Hopper-v5": 3600, "Walker2d-v5": 5000, "HalfCheetah-v5": 12000}
     for env_id, entry in entries.items():
         assert entry["n_timesteps"] == 100_000  # 50 epochs x 2000 gradient steps
         assert (entry["learning_rate"], entry["batch_size"], entry["context_len"]) == (3e-4, 2048, 6)
         assert entry["policy_kwargs"]["embed_dim"] == 128
         if env_id in targets:
             assert entry["target_return"] == targets[env_id]
-        assert entry["return_scale"] == (1.0 if env_id.startswith("AntMaze") else 1000.0)
+        if env_id.startswith(("AntMaze", "Adroit")):  # Minari's data: the paper's rule, env from the dataset
+            assert entry["target_return"] is None and entry["env_from_dataset"] is True
+        assert entry["return_scale"] == (100.0 if env_id.startswith("AntMaze") else 1000.0)
         if name == "drdt3":
             assert (entry["n_diffusion_steps"], entry["dt3_loss_coef"], entry["refiner"]) == (5, 0.2, "diffusion")
         else:
@@ -183,6 +240,7 @@ def test_paper_yaml_entries(name: str) -> None:
         assert entry["policy_kwargs"]["sequence_model"] == expected_blocks
     maze = entries["AntMaze_UMaze-v4"]
     assert maze["env_kwargs"]["continuing_task"] is True and maze["env_kwargs"]["reset_target"] is False
+    assert maze["eval_maze"] == "data"
     assert maze["eval_env_kwargs"]["maze_map"] != maze["env_kwargs"]["maze_map"]
 
 
@@ -249,6 +307,12 @@ def test_train_writes_zoo_layout_continues_and_enjoy_replays(pendulum_dataset: s
     run_train([*common, "-i", str(run / "Pendulum-v1.zip"), "-n", "10", "--eval-freq", "-1", "--save-replay-buffer"])
     resumed = DRDT3.load(logs / "drdt3" / "Pendulum-v1_2" / "Pendulum-v1.zip")
     assert resumed._n_updates == 50  # 40 + 10 gradient steps on the same weights and optimizer
+    # The weights continue from the zip: the first run's model loaded here (as rl-zoo's -i loads it,
+    # with the run's seed) and trained for the same 10 steps ends with the resumed run's weights.
+    reference = DRDT3.load(run / "Pendulum-v1.zip", env=gym.make("Pendulum-v1"), dataset=pendulum_dataset, seed=0)
+    reference.learn(10)
+    assert not th.equal(flat_params(resumed), flat_params(DRDT3.load(run / "Pendulum-v1.zip")))
+    th.testing.assert_close(flat_params(resumed), flat_params(reference), rtol=0, atol=1e-6)
 
     # enjoy replays the first run; without reward feedback predict would raise on the second step.
     result = run_module(
@@ -284,6 +348,8 @@ def test_robotics_entries_end_to_end(
         ref_min_score=ref_scores[0], ref_max_score=ref_scores[1], eval_env=gym.make(env_id, **eval_env_kwargs),
     )
     entry = shrink(entry, local_id, 20, 100, env_kwargs=env_kwargs, eval_env_kwargs=eval_env_kwargs)
+    if "eval_maze" in entry:
+        entry["eval_maze"] = "eval_spec"  # evaluate on the dataset's eval env spec (30-step episodes here)
     config = write_yaml(tmp_path / "e.yml", env_id, entry)
     logs = tmp_path / "logs"
     run_train(["--algo", "drdt3", "--env", env_id, "-conf", str(config), "-f", str(logs), "--eval-freq", "20",
@@ -295,6 +361,8 @@ def test_robotics_entries_end_to_end(
     assert (run / "best_model.zip").is_file()
     model = DRDT3.load(run / f"{env_id}.zip")
     buffer = load_trajectories(local_id)
+    if isinstance(model.observation_space, gym.spaces.Dict):  # AntMaze
+        check_dict_predict_equals_box_predict(model, lambda: buffer.make_env(eval_env=True))
     eval_env = model.wrap_env(buffer.make_env(eval_env=True))
     returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=1, return_episode_rewards=True)
     score = buffer.normalized_score(np.mean(returns))
@@ -372,12 +440,87 @@ def test_optimize_two_workers_journal_file_and_trial_id(pendulum_dataset: str, t
     )
 
 
-@pytest.mark.skipif(POSTGRES_URL is None, reason="DRDT3_TEST_POSTGRES_URL not set (.ci/run sets it)")
-def test_optimize_two_workers_postgres(pendulum_dataset: str, tmp_path: Path) -> None:
-    study_name = f"drdt3-{uuid.uuid4().hex[:12]}"
-    optuna.create_study(storage=POSTGRES_URL, study_name=study_name, direction="maximize")
+@pytest.mark.parametrize("algo", ["dt3", "dt"])
+def test_optimize_the_presets_without_a_refiner(
+    algo: str, pendulum_dataset: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--algo dt3`` / ``--algo dt -optimize``: their sampler runs, searches no refiner parameter (zeta,
+    N), and the trial's model is the preset with the sampled values."""
+    built: list[DRDT3] = []
+
+    class Recording(zoo.OFFLINE_ALGOS[algo]):  # the preset, remembering the models it builds
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            built.append(self)
+
+    monkeypatch.setitem(zoo.OFFLINE_ALGOS, algo, Recording)
+    journal = tmp_path / "study.log"
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(journal)))
+    optuna.create_study(storage=storage, study_name=algo, direction="maximize")
+    run_train(["--algo", algo, "--env", "Pendulum-v1", "-conf", str(optimize_config(tmp_path)), "-optimize",
+               "--storage", str(journal), "--study-name", algo, "--n-trials", "1", "--n-evaluations", "1",
+               "--eval-episodes", "1", "--no-optim-plots", "-f", str(tmp_path / "logs")])
+    (trial,) = optuna.load_study(storage=storage, study_name=algo).trials
+    assert trial.state == optuna.trial.TrialState.COMPLETE
+    assert set(trial.params) == {"learning_rate", "batch_size", "context_len", "embed_dim", "rtg_scale_factor"}
+    (model,) = built
+    assert model.policy.refiner is None
+    assert model.policy.sequence_model == ("gpt" if algo == "dt" else "attention_ttt")
+    assert model.dt3_loss == ("l2" if algo == "dt" else "l1") and model.num_timesteps == 30
+    assert (model.batch_size, model.context_len, model.policy.embed_dim, model.rtg_scale_factor) == (
+        trial.params["batch_size"], trial.params["context_len"], trial.params["embed_dim"],
+        trial.params["rtg_scale_factor"],
+    )
+    assert model.learning_rate == pytest.approx(trial.params["learning_rate"])
+
+
+@pytest.fixture(scope="module")
+def postgres_url() -> Iterator[str]:
+    """DRDT3_TEST_POSTGRES_URL, else a throwaway local server (Unix socket only, trust authentication,
+    in a temporary folder; as the ``postgres`` user when the tests run as root), stopped afterwards."""
+    if POSTGRES_URL:
+        yield POSTGRES_URL
+        return
+    initdb, pg_ctl = shutil.which("initdb"), shutil.which("pg_ctl")
+    if not (initdb and pg_ctl):
+        pytest.skip("DRDT3_TEST_POSTGRES_URL not set and no PostgreSQL server binaries (initdb, pg_ctl) found")
+    prefix: list[str] = []
+    base = Path(tempfile.mkdtemp(prefix="drdt3-pg-"))  # not under pytest's root-only tmp folders
+    if os.geteuid() == 0:  # initdb refuses to run as root
+        runuser = shutil.which("runuser")
+        try:
+            user = pwd.getpwnam("postgres")
+        except KeyError:
+            user = None
+        if runuser is None or user is None:
+            shutil.rmtree(base)
+            pytest.skip("running as root without a 'postgres' user (or runuser) to start a PostgreSQL server")
+        prefix = [runuser, "-u", "postgres", "--"]
+        os.chown(base, user.pw_uid, user.pw_gid)
+    data, socket_dir = base / "data", base
+    with socketlib.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    run = dict(check=True, capture_output=True, text=True, timeout=120)
     try:
-        run_workers(POSTGRES_URL, study_name, optimize_config(tmp_path), tmp_path)
-        check_study(optuna.load_study(storage=POSTGRES_URL, study_name=study_name), 4)
+        subprocess.run([*prefix, initdb, "-D", str(data), "-A", "trust", "-U", "drdt3", "-E", "UTF8", "--no-sync"], **run)
+        options = f"-p {port} -k {socket_dir} -c listen_addresses='' -c fsync=off"
+        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-l", str(base / "server.log"), "-o", options, "-w", "start"], **run)
+    except subprocess.CalledProcessError as error:
+        shutil.rmtree(base, ignore_errors=True)
+        pytest.skip(f"could not start a local PostgreSQL server: {error.stderr[-500:]}")
+    try:
+        yield f"postgresql+psycopg2://drdt3@/postgres?host={socket_dir}&port={port}"
     finally:
-        optuna.delete_study(storage=POSTGRES_URL, study_name=study_name)
+        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-m", "immediate", "-w", "stop"], capture_output=True, timeout=60)
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_optimize_two_workers_postgres(pendulum_dataset: str, tmp_path: Path, postgres_url: str) -> None:
+    study_name = f"drdt3-{uuid.uuid4().hex[:12]}"
+    optuna.create_study(storage=postgres_url, study_name=study_name, direction="maximize")
+    try:
+        run_workers(postgres_url, study_name, optimize_config(tmp_path), tmp_path)
+        check_study(optuna.load_study(storage=postgres_url, study_name=study_name), 4)
+    finally:
+        optuna.delete_study(storage=postgres_url, study_name=study_name)
