@@ -1,0 +1,97 @@
+"""The small pure parts of benchmarks/scores.py (normalisation, run keys, the results file, the table).
+
+benchmarks/ is not a package: the script is imported from its path. Its long runs stay out of the suite.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from pathlib import Path
+from unittest import mock
+
+import numpy as np
+import pytest
+
+SCORES_PY = Path(__file__).resolve().parents[1] / "benchmarks" / "scores.py"
+# D4RL's hopper reference returns (random, expert), as D4RL's infos module gives them.
+HOPPER_RANDOM, HOPPER_EXPERT = -20.272305, 3234.3
+
+
+@pytest.fixture(scope="module")
+def scores():
+    spec = importlib.util.spec_from_file_location("benchmark_scores", SCORES_PY)
+    module = importlib.util.module_from_spec(spec)
+    with mock.patch.dict(os.environ):  # the script sets OMP_NUM_THREADS for its own runs
+        spec.loader.exec_module(module)
+    return module
+
+
+def run(algo: str, seed: int, normalized_mean: float, **extra) -> dict:
+    """A finished run record with the fields the table reads."""
+    return dict(algo=algo, dataset="hopper-medium", seed=seed, steps=2000, batch_size=256, eval_episodes=10,
+                target_return=3600.0, normalized_mean=normalized_mean, normalized_std=1.5,
+                mean_return=100.0 * seed + 1000.0, train_s=60.0 * (seed + 1), **extra)
+
+
+def test_normalise_is_d4rls_hopper_formula(scores):
+    returns = [HOPPER_RANDOM, HOPPER_EXPERT, 1000.0]
+    expected = [0.0, 100.0, 100.0 * (1000.0 - HOPPER_RANDOM) / (HOPPER_EXPERT - HOPPER_RANDOM)]
+    np.testing.assert_allclose(scores.normalise(returns), expected, rtol=1e-12, atol=1e-9)
+    assert scores.normalise(np.float32(1.0)).dtype == np.float64
+
+
+def test_key_names_a_run_by_algorithm_data_seed_and_budget(scores):
+    a = run("dt", 0, 50.0)
+    assert scores.key(a) == ("dt", "hopper-medium", 0, 2000, 256, 3600.0)
+    assert scores.key({**a, "eval_episodes": 5, "normalized_mean": 1.0}) == scores.key(a)  # results do not count
+    for change in ({"seed": 1}, {"steps": 100}, {"batch_size": 64}, {"target_return": 1800.0}, {"algo": "dt3"}):
+        assert scores.key({**a, **change}) != scores.key(a), change
+
+
+def test_save_and_load_runs(scores, tmp_path):
+    path = tmp_path / "scores.json"
+    assert scores.load_runs(path) == []  # no file yet
+    runs = [run("dt", 0, 50.0), {**run("bc", 1, 20.0), "error": "Traceback ..."}]
+    scores.save_runs(path, runs)
+    assert scores.load_runs(path) == runs
+    scores.save_runs(path, runs[:1])  # replaced, not appended, and no temporary file left behind
+    assert scores.load_runs(path) == runs[:1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scores.json"]
+
+
+def test_write_table(scores, tmp_path):
+    runs = [
+        run("dt", 0, 60.0), run("dt", 1, 70.0),
+        run("drdt3", 0, 40.0, diagnostics={"coarse_mse": 0.25, "refined_mse": 0.125, "refined_minus_coarse_abs": 0.5},
+            coarse_only_normalized_mean=45.0),
+        run("bc", 0, 55.0),
+        {**run("dt3", 0, 0.0), "error": "Traceback ..."},
+    ]
+    md = tmp_path / "scores.md"
+    scores.write_table(runs, md)
+    text = md.read_text()
+    lines = text.splitlines()
+    assert "Budget: **2000 gradient steps at batch 256**" in text and "seeds [0, 1]" in text
+    assert "| algorithm | hopper-medium |" in lines
+    # Two seeds: mean ± std of the seeds' means, the mean raw return and training minutes, "2 seeds".
+    dt_cell = f"{np.mean([60.0, 70.0]):.1f} ± {np.std([60.0, 70.0]):.1f} (1050; 1.5 min, 2 seeds)"
+    assert f"| {scores.LABELS['dt']} | {dt_cell} |" in lines
+    # One seed: that run's mean ± std over its episodes.
+    assert f"| {scores.LABELS['drdt3']} | 40.0 ± 1.5 (1000; 1.0 min) |" in lines
+    assert f"| {scores.LABELS['bc']} | 55.0 ± 1.5 (1000; 1.0 min) |" in lines
+    # The failed run is listed, not tabled.
+    assert "Failed runs: dt3/hopper-medium/seed 0" in text
+    assert not any(line.startswith(f"| {scores.LABELS['dt3']} |") for line in lines)
+    assert "- hopper-medium: DRDT3 does NOT beat DT (40.0 vs 65.0)." in lines
+    # Side by side with the paper, and the action-error table of runs with diagnostics.
+    paper = scores.PAPER["dt"]["hopper-medium"]
+    assert f"| {scores.LABELS['dt']} | 65.0 | {paper} |" in lines
+    assert f"| {scores.LABELS['drdt3']} | hopper-medium | 0 | 40.0 | 45.0 | 0.2500 | 0.1250 | 0.5000 |" in lines
+    # The score table's rows follow ALGOS' order.
+    first = lines.index("| algorithm | hopper-medium |") + 2
+    rows = lines[first : lines.index("", first)]
+    assert [row.split(" | ")[0][2:] for row in rows] == [scores.LABELS[a] for a in ("bc", "dt", "drdt3")]
+    # Nothing finished: no table, only the footer.
+    scores.write_table([], md)
+    assert "| algorithm |" not in md.read_text()
