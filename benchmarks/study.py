@@ -20,7 +20,14 @@ Grids (``--grid``):
 - ``main``: the 20,000-step study of DT, DT3, DRDT3, the options, BC, d3rlpy DT and IQL on
   hopper-medium / -medium-replay / -medium-expert, in priority order (seed 0 first).
 
-Usage::
+Usage (from a snapshot of the code, so that edits made while a study runs never reach it: the
+worktree's code is imported, results go to the main checkout's ``--out``)::
+
+    git worktree add ../study_wt HEAD && cd ../study_wt
+    PYTHONPATH=$PWD OMP_NUM_THREADS=1 nohup python benchmarks/study.py --grid heads --jobs 2 --commit \
+        --out /path/to/main/benchmarks/results/scores.json > /tmp/study_heads.log 2>&1 &
+
+or directly in the checkout::
 
     OMP_NUM_THREADS=1 nohup python benchmarks/study.py --grid main --jobs 2 --commit > benchmarks/results/study_main.log 2>&1 &
     python benchmarks/study.py --grid main --table-only
@@ -398,8 +405,9 @@ def _plots(sel: list[dict], grid: str, datasets: list[str], algos: list[str]) ->
 def git_commit(message: str) -> None:
     paths = [str(p) for p in [RESULTS / "scores.json", *RESULTS.glob("study_*.md"), *RESULTS.glob("study_*.png")]]
     for _ in range(10):
-        subprocess.run(["git", "add", "--", *paths], cwd=ROOT, capture_output=True)
-        proc = subprocess.run(["git", "commit", "-q", "-m", message, "--", *paths], cwd=ROOT, capture_output=True, text=True)
+        subprocess.run(["git", "add", "--", *paths], cwd=RESULTS, capture_output=True)
+        proc = subprocess.run(["git", "commit", "-q", "-m", message, "--", *paths], cwd=RESULTS, capture_output=True,
+                              text=True)
         if proc.returncode == 0 or "nothing to commit" in proc.stdout + proc.stderr:
             return
         time.sleep(3)  # another git process holds the index lock
@@ -423,6 +431,8 @@ def main() -> None:
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args()
 
+    global RESULTS
+    RESULTS = args.out.resolve().parent  # tables, plots and commits go next to the results file
     cfg = GRIDS[args.grid]
     if args.table_only:
         write_report(load_runs(args.out), args.grid)
