@@ -348,12 +348,27 @@ def test_runtime_imports_neither_torch_nor_sb3(drdt3: DRDT3, drdt3_onnx: Path, t
 
 
 # ---------------------------------------------------------------------- errors
-def test_export_errors(drdt3: DRDT3, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+def test_export_errors(drdt3: DRDT3, drdt3_onnx: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     untrained = DRDT3("MlpSeqPolicy", pendulum(), policy_kwargs=TINY, **TRAIN)
     with pytest.raises(ValueError, match="statistics.*never initialised"):
         export_onnx(untrained, tmp_path / "x.onnx")
     with pytest.raises(TypeError, match="DRDT3 / DT3 / DT"):
         export_onnx(th.nn.Linear(2, 2), tmp_path / "x.onnx")
+    # the post-export check: a graph that does not act like the torch policy is refused and removed
+    from sb3_drdt3.export._export import ActingStep, _check_graph
+
+    class Shifted(ActingStep):
+        def forward(self, *inputs):
+            action, scaled = super().forward(*inputs)
+            return action, scaled + 1e-3
+
+    drdt3.policy.set_training_mode(False)
+    copied = tmp_path / "copy.onnx"
+    copied.write_bytes(drdt3_onnx.read_bytes())
+    _check_graph(copied, ActingStep(drdt3.policy), drdt3.policy, stochastic=False)  # passes
+    with pytest.raises(RuntimeError, match="'scaled_action' differs from the torch policy"):
+        _check_graph(copied, Shifted(drdt3.policy), drdt3.policy, stochastic=False)
+    assert not copied.exists()
     monkeypatch.setitem(sys.modules, "onnxscript", None)  # as if not installed
     with pytest.raises(ImportError, match=r"pip install sb3_drdt3\[export\]"):
         export_onnx(drdt3, tmp_path / "x.onnx")

@@ -201,8 +201,8 @@ def export_onnx(
         draws as an extra input ``noise`` (N, B, act_dim), so the caller owns the randomness. Models
         without a refiner (DT3, DT) are deterministic either way and never take noise.
     :param check: run the written graph once with onnxruntime (when installed) on example windows
-        of another batch size and compare it with the torch policy (raises ``RuntimeError`` on a
-        mismatch).
+        of another batch size and compare it with the torch policy; on a mismatch the file is removed
+        and ``RuntimeError`` raised.
     :return: the path written.
     """
     policy = _policy_of(model)
@@ -273,7 +273,8 @@ def _check_graph(path: Path, step: ActingStep, policy: SeqPolicy, stochastic: bo
     for name, a, b in zip(OUTPUT_NAMES, got, expected):
         if a.shape != b.shape or not np.allclose(a, b, rtol=1e-4, atol=1e-4):
             err = np.abs(a - b).max() if a.shape == b.shape else f"shape {a.shape} vs {b.shape}"
+            path.unlink()  # a graph known to act differently must not be deployed by mistake
             raise RuntimeError(
-                f"The exported graph's {name!r} differs from the torch policy (max error {err}): the policy "
-                "uses an operation the ONNX exporter does not reproduce. Please report it."
+                f"The exported graph's {name!r} differs from the torch policy (max error {err}), so it was "
+                "not kept: the policy uses an operation the ONNX exporter does not reproduce. Please report it."
             )
