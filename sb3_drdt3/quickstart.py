@@ -12,8 +12,15 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -105,11 +112,14 @@ def run_quickstart(
     progress_bar: bool = True,
     curve_points: int = 5,
     curve_episodes: int = 2,
+    command: str | None = None,
 ) -> dict[str, dict[str, float]]:
     """Build (or fetch) the data, train DRDT3 and DT, evaluate, save models, curves and a plot.
 
     The training curves evaluate ``curve_episodes`` episodes at ``curve_points`` points of training;
-    the final table uses ``eval_episodes`` deterministic episodes per model.
+    the final table uses ``eval_episodes`` deterministic episodes per model. The run's record (the
+    command, commit, load, wall time, dataset size, behaviour mean and the table) goes to
+    ``quickstart.json`` in ``output`` (see :func:`quickstart_record`).
 
     :return: ``{"behaviour data" | "DT" | "DRDT3": {"return": ..., "normalized": ...}}``.
     """
@@ -124,6 +134,7 @@ def run_quickstart(
     out = Path(output)
     out.mkdir(parents=True, exist_ok=True)
     started = time.time()
+    commit, load_before = _commit(), os.getloadavg()
     if dataset is None:
         print(f"Building the local dataset {QUICKSTART_DATASET} ({QUICKSTART_ENV}, mixed quality) ...")
         build_quickstart_dataset(seed=seed)
@@ -173,9 +184,92 @@ def run_quickstart(
     _write_curves(out / "curves.csv", curves)
     _plot(out / "curves.png", curves, behaviour, curve_episodes)
     print(_table(rows, dataset, steps, eval_episodes))
-    print(f"\nModels: {out}/dt_model.zip, {out}/drdt3_model.zip; curves: {out}/curves.csv; plot: {out}/curves.png")
-    print(f"Total time {time.time() - started:.0f} s")
+    record = quickstart_record(
+        rows, command=command or _default_command(dataset, env_id, steps, output, seed, eval_episodes),
+        commit=commit, load_before=load_before, load_after=os.getloadavg(), started=started,
+        wall_s=time.time() - started, dataset=dataset, env_id=env_id, buffer=buffer,
+        settings=dict(steps=steps, seed=seed, eval_episodes=eval_episodes, curve_points=curve_points,
+                      curve_episodes=curve_episodes, **{k: repr(v) if callable(v) else v for k, v in kwargs.items()},
+                      policy_kwargs=policy_kwargs),
+    )
+    write_record(out / "quickstart.json", record)
+    print(f"\nModels: {out}/dt_model.zip, {out}/drdt3_model.zip; curves: {out}/curves.csv; plot: {out}/curves.png; "
+          f"record: {out}/quickstart.json")
+    print(f"Total time {record['wall_s']:.0f} s")
     return rows
+
+
+def _commit() -> str:
+    """The checkout's commit (short), "+dirty" when sb3_drdt3/ has uncommitted changes; "unknown" outside git."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=here,
+                              check=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], capture_output=True, text=True, cwd=here,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "") if head else "unknown"
+
+
+def _default_command(dataset, env_id, steps, output, seed, eval_episodes) -> str:
+    args = ["python", "-m", "sb3_drdt3", "quickstart"]
+    if dataset != QUICKSTART_DATASET:
+        args += ["--dataset", str(dataset)] + (["--env", str(env_id)] if env_id else [])
+    for flag, value, default in (("--steps", steps, 1000), ("--output", output, "quickstart_output"),
+                                 ("--seed", seed, 0), ("--eval-episodes", eval_episodes, 5)):
+        if value != default:
+            args += [flag, str(value)]
+    return shlex.join(args)
+
+
+def quickstart_record(
+    rows: dict[str, dict[str, Any]],
+    *,
+    command: str,
+    commit: str,
+    load_before: tuple[float, float, float],
+    load_after: tuple[float, float, float],
+    started: float,
+    wall_s: float,
+    dataset: str,
+    env_id: str | None,
+    buffer: Any,
+    settings: dict[str, Any],
+) -> dict[str, Any]:
+    """The results record of one quickstart run (what ``quickstart.json`` holds).
+
+    ``rows`` is :func:`run_quickstart`'s table; ``buffer`` the dataset's
+    :class:`~sb3_drdt3.data.TrajectoryBuffer` (its size, behaviour returns and reference scores).
+    """
+    import torch
+
+    returns = np.asarray(buffer.episode_returns, dtype=np.float64)
+    return {
+        "command": command,
+        "commit": commit,
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+        "wall_s": float(wall_s),
+        "loadavg_before": [float(x) for x in load_before],
+        "loadavg_after": [float(x) for x in load_after],
+        "machine": {"cpus": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+                    "python": platform.python_version()},
+        "dataset": {"id": dataset, "env": env_id, "episodes": int(buffer.n_episodes), "steps": int(buffer.n_steps),
+                    "ref_min_score": buffer.ref_min_score, "ref_max_score": buffer.ref_max_score},
+        "behaviour": {"mean_return": float(returns.mean()), "std_return": float(returns.std()),
+                      "best_return": float(returns.max())},
+        "settings": settings,
+        "results": {name: {key: None if value is None else float(value) for key, value in row.items()}
+                    for name, row in rows.items()},
+    }
+
+
+def write_record(path: str | Path, record: dict[str, Any]) -> None:
+    """Write ``record`` as indented JSON (a temporary file replaced at the end: never half written)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1, sort_keys=False) + "\n")
+    tmp.replace(path)
 
 
 def _read_losses(path: Path) -> dict[int, float]:
@@ -237,6 +331,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--no-progress-bar", action="store_true")
     args = parser.parse_args(argv)
+    command = shlex.join(["python", "-m", "sb3_drdt3", "quickstart", *(sys.argv[1:] if argv is None else argv)])
     run_quickstart(
-        args.dataset, args.env, args.steps, args.output, args.seed, args.eval_episodes, not args.no_progress_bar
+        args.dataset, args.env, args.steps, args.output, args.seed, args.eval_episodes, not args.no_progress_bar,
+        command=command,
     )
