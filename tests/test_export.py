@@ -369,9 +369,11 @@ def test_export_errors(drdt3: DRDT3, drdt3_onnx: Path, monkeypatch: pytest.Monke
     with pytest.raises(RuntimeError, match="'scaled_action' differs from the torch policy"):
         _check_graph(copied, Shifted(drdt3.policy), drdt3.policy, stochastic=False)
     assert not copied.exists()
-    monkeypatch.setitem(sys.modules, "onnxscript", None)  # as if not installed
-    with pytest.raises(ImportError, match=r"pip install sb3_drdt3\[export\]"):
-        export_onnx(drdt3, tmp_path / "x.onnx")
+    for package in ("onnx", "onnxscript"):
+        with monkeypatch.context() as patch:
+            patch.setitem(sys.modules, package, None)  # as if not installed
+            with pytest.raises(ImportError, match=r"pip install sb3_drdt3\[export\]"):
+                export_onnx(drdt3, tmp_path / "x.onnx")
     assert not (tmp_path / "x.onnx").exists()
 
 
