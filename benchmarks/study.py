@@ -84,6 +84,8 @@ LABELS = {
 
 _HM, _HMR, _HME = "hopper-medium", "hopper-medium-replay", "hopper-medium-expert"
 GRIDS: dict[str, dict] = {
+    # a minute-long check of the whole pipeline (use with --eval-episodes 2 --out /tmp/smoke.json)
+    "smoke": dict(steps=40, eval_every=20, runs=[(a, _HM, 0) for a in ("drdt3", "drdt3_state", "bc")]),
     "heads": dict(steps=5000, eval_every=2500, runs=[
         (algo, _HM, seed) for seed in (0, 1) for algo in ("dt3_h1", "dt3_h2", "dt3_h4", "dt3_h8")]),
     "main": dict(steps=20_000, eval_every=2000, runs=[
@@ -426,11 +428,10 @@ def main() -> None:
     parser.add_argument("--precision", choices=["fp32", "bf16"], default="bf16", help="sb3_drdt3's training path")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=RESULTS / "scores.json")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "scores.json")
     parser.add_argument("--commit", action="store_true", help="git-commit the results after every finished run")
     parser.add_argument("--table-only", action="store_true")
     args = parser.parse_args()
-
     global RESULTS
     RESULTS = args.out.resolve().parent  # tables, plots and commits go next to the results file
     cfg = GRIDS[args.grid]
