@@ -506,9 +506,10 @@ def postgres_url() -> Iterator[str]:
         subprocess.run([*prefix, initdb, "-D", str(data), "-A", "trust", "-U", "drdt3", "-E", "UTF8", "--no-sync"], **run)
         options = f"-p {port} -k {socket_dir} -c listen_addresses='' -c fsync=off"
         subprocess.run([*prefix, pg_ctl, "-D", str(data), "-l", str(base / "server.log"), "-o", options, "-w", "start"], **run)
-    except subprocess.CalledProcessError as error:
+    except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as error:
+        subprocess.run([*prefix, pg_ctl, "-D", str(data), "-m", "immediate", "stop"], capture_output=True, timeout=60)
         shutil.rmtree(base, ignore_errors=True)
-        pytest.skip(f"could not start a local PostgreSQL server: {error.stderr[-500:]}")
+        pytest.skip(f"could not start a local PostgreSQL server: {str(error.stderr or error)[-500:]}")
     try:
         yield f"postgresql+psycopg2://drdt3@/postgres?host={socket_dir}&port={port}"
     finally:
