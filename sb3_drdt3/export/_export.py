@@ -134,6 +134,7 @@ def _metadata(model: Any, policy: SeqPolicy, stochastic: bool) -> dict[str, Any]
         "return_scale": float(policy.return_scale),
         "sequence_model": policy.sequence_model,
         "refiner": policy.refiner_name,
+        "refiner_condition": getattr(policy, "refiner_condition", "coarse") if policy.refiner is not None else None,
         "n_diffusion_steps": policy.n_diffusion_steps if policy.refiner is not None else None,
         "stochastic_graph": stochastic,
         "observation_space": _space_json(policy.observation_space),
