@@ -22,7 +22,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 
 from sb3_drdt3.data import flatten_observation, flatten_space
-from sb3_drdt3.nn import DT3, DiffusionRefiner
+from sb3_drdt3.nn import DiffusionRefiner, DT3Network
 from sb3_drdt3.wrappers import get_prev_rewards
 
 REFINER_CONDITIONS = ("coarse", "coarse_state", "coarse_hidden")
@@ -144,7 +144,7 @@ class SeqPolicy(BasePolicy):
         self._build(lr_schedule)
 
     def _build(self, lr_schedule: Schedule) -> None:
-        self.dt3 = DT3(
+        self.dt3 = DT3Network(
             obs_dim=self.obs_dim,
             act_dim=self.act_dim,
             context_len=self.context_len,

@@ -5,13 +5,8 @@ import math
 import pytest
 import torch
 
-from sb3_drdt3.nn import (
-    DiffusionRefiner,
-    GatedMLPNoiseApproximator,
-    MLPNoiseApproximator,
-    vp_beta_schedule,
-)
-from sb3_drdt3.nn.diffusion import AdaLNBlock, GatedMLP, NoiseApproximator, PlainMLP
+from sb3_drdt3.nn import DiffusionRefiner, vp_beta_schedule
+from sb3_drdt3.nn.noise_approximator import AdaLNBlock, GatedMLP, NoiseApproximator, PlainMLP
 
 A = 3
 
@@ -98,11 +93,11 @@ def test_in_context_init_outputs_zero():
     )
 
 
-@pytest.mark.parametrize("mlp", ["gated", "plain", "gated_mlp", "mlp"])
+@pytest.mark.parametrize("mlp", ["gated", "plain"])
 @pytest.mark.parametrize("conditioning", ["adaln", "in_context"])
 def test_variants(mlp, conditioning):
     ref = DiffusionRefiner(A, approximator_kwargs={"mlp": mlp}, conditioning=conditioning, hidden_dim=16)
-    inner = GatedMLP if mlp.startswith("gated") else PlainMLP
+    inner = GatedMLP if mlp == "gated" else PlainMLP
     assert all(isinstance(b.mlp, inner) for b in ref.model.blocks)
     assert any(isinstance(b, AdaLNBlock) for b in ref.model.blocks) == (conditioning == "adaln")
     perturb(ref.model)
@@ -111,10 +106,12 @@ def test_variants(mlp, conditioning):
     assert ref.sample(coarse).shape == (5, A)
 
 
-def test_named_approximators():
-    assert isinstance(GatedMLPNoiseApproximator(A).blocks[0].mlp, GatedMLP)
-    assert isinstance(MLPNoiseApproximator(A).blocks[0].mlp, PlainMLP)
-    assert isinstance(MLPNoiseApproximator(A, conditioning="in_context").final, torch.nn.Sequential)
+def test_unknown_variants_are_refused():
+    with pytest.raises(ValueError, match="mlp must be 'gated' or 'plain'"):
+        NoiseApproximator(A, mlp="gated_mlp")
+    with pytest.raises(ValueError, match="conditioning must be"):
+        NoiseApproximator(A, conditioning="cross")
+    assert isinstance(NoiseApproximator(A, mlp="plain", conditioning="in_context").final, torch.nn.Sequential)
 
 
 def test_loss_gradient_reaches_coarse_action():

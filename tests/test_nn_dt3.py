@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from sb3_drdt3.nn import DT3
+from sb3_drdt3.nn import DT3Network
 
 OBS, ACT, K = 5, 3, 6
 MODELS = ["attention_ttt", "gpt", "attention_mamba"]
@@ -17,10 +17,10 @@ def _one_thread():
     torch.set_num_threads(n)
 
 
-def make(sequence_model: str, **kwargs) -> DT3:
+def make(sequence_model: str, **kwargs) -> DT3Network:
     torch.manual_seed(0)
     kwargs = {"embed_dim": 32, "n_heads": 2, "n_layers": 2, "max_timestep": 50, **kwargs}
-    return DT3(OBS, ACT, context_len=K, sequence_model=sequence_model, **kwargs).eval()
+    return DT3Network(OBS, ACT, context_len=K, sequence_model=sequence_model, **kwargs).eval()
 
 
 def batch(B: int = 3, k: int = K, seed: int = 1):

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from sb3_drdt3.nn import DT3, DiffusionRefiner, num_parameters
+from sb3_drdt3.nn import DiffusionRefiner, DT3Network, num_parameters
 
 OBS, ACT, K, D, T = 11, 3, 6, 128, 1000
 
@@ -57,7 +57,7 @@ PAPER = {"attention_ttt": ("DT3 234.6K", "DRDT3 235K"), "gpt": ("DT 226.8K", "w/
 
 @pytest.mark.parametrize("sequence_model", list(EXPECTED))
 def test_parameter_counts_match_closed_form(sequence_model):
-    model = DT3(OBS, ACT, context_len=K, embed_dim=D, n_layers=1, n_heads=1, max_timestep=T,
+    model = DT3Network(OBS, ACT, context_len=K, embed_dim=D, n_layers=1, n_heads=1, max_timestep=T,
                 sequence_model=sequence_model)  # fmt: skip
     ref = DiffusionRefiner(ACT)
     assert model.num_parameters() == EXPECTED[sequence_model]

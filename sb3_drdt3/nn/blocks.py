@@ -55,7 +55,7 @@ class AttentionTTTBlock(nn.Module):
     """Post-norm Attention-TTT block (paper Fig. 2): x = LN(x + Attn(x)); x = LN(x + TTT(x)).
 
     ``ttt_kwargs`` go to :class:`TTTLinear` (``mini_batch_size``, ``inner``, ``base_lr``; ``n_heads``
-    defaults to the attention's). ``ttt_form`` ("dual" | "primal") selects the TTT computation.
+    defaults to the attention's).
     """
 
     def __init__(
@@ -68,11 +68,10 @@ class AttentionTTTBlock(nn.Module):
         self.ttt = TTTLinear(d_model, **ttt_kwargs)
         self.dropout = Dropout(dropout)
         self.ln_2 = nn.LayerNorm(d_model)
-        self.ttt_form = "dual"
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         x = self.ln_1(x + self.attn(x, mask))
-        x = self.ln_2(x + self.dropout(self.ttt(x, mask, form=self.ttt_form)))
+        x = self.ln_2(x + self.dropout(self.ttt(x, mask)))
         return x
 
 

@@ -1,4 +1,4 @@
-"""DT3: Decision-Transformer token layout with Attention-TTT blocks; predicts coarse actions."""
+"""DT3Network: Decision-Transformer token layout with Attention-TTT blocks; predicts coarse actions."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from .utils import num_parameters
 SEQUENCE_MODELS = ("attention_ttt", "gpt", "attention_mamba")
 
 
-class DT3(nn.Module):
+class DT3Network(nn.Module):
     """Return-conditioned sequence model over (R_1, s_1, a_1, ..., R_K, s_K, a_K).
 
     Every token type has its own linear embedding; a learnt timestep embedding is added to all
@@ -30,7 +30,8 @@ class DT3(nn.Module):
         max_timestep: size of the timestep table; larger timesteps are clamped to
             ``max_timestep - 1`` (and negative ones to 0).
 
-    All actions are normalised to [-1, 1]; the policy maps them to the environment's bounds.
+    All actions are normalised to [-1, 1]; the policy maps them to the environment's bounds. (The
+    network of the algorithms :class:`sb3_drdt3.DT3` / ``DRDT3``; ``SeqPolicy.dt3`` holds it.)
     """
 
     def __init__(
