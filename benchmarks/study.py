@@ -135,11 +135,12 @@ def _window_diagnostics(model, n: int = 4096) -> dict:
     return out
 
 
-def _evaluate(model, spec: dict, target: float) -> list[float]:
+def _evaluate(model, spec: dict, target: float, deterministic: bool = True) -> list[float]:
     from sb3_drdt3.evaluation import evaluate
 
     env = make_eval_env(min(spec["eval_episodes"], 10), spec["eval_seed"])
-    return evaluate(model, env, spec["eval_episodes"], target_returns=[target])[0].returns.tolist()
+    results = evaluate(model, env, spec["eval_episodes"], target_returns=[target], deterministic=deterministic)
+    return results[0].returns.tolist()
 
 
 def run_ours(spec: dict) -> dict:
@@ -202,6 +203,15 @@ def run_ours(spec: dict) -> dict:
     record = {"curve": progress["curve"], "train_s": progress["train_s"], "eval_s": progress["eval_s"],
               "losses": progress["losses"], "n_params": sum(p.numel() for p in model.policy.parameters()),
               "returns": progress["curve"][-1]["returns"]}
+    if model.policy.refiner is not None:
+        # The paper's Algorithm 2 samples the reverse chain; the curve uses its deterministic mean path.
+        record["stochastic_returns"] = _evaluate(model, spec, spec["target_return"], deterministic=False)
+        # The same trained model acting with its coarse actions (refiner bypassed): does the refiner help?
+        refiner, model.policy.refiner = model.policy.refiner, None
+        try:
+            record["coarse_only_returns"] = _evaluate(model, spec, spec["target_return"])
+        finally:
+            model.policy.refiner = refiner
     if spec["seed"] == 0:
         best = spec["target_return"] / spec["eta"]
         record["target_sweep"] = [{"eta": eta, "target": eta * best, "returns": _evaluate(model, spec, eta * best)}
@@ -258,6 +268,9 @@ def run_one(spec: dict) -> dict:
         point.setdefault("normalized_mean", float(normalise(point["returns"]).mean()))
     for point in body.get("target_sweep", []):
         point["normalized_mean"] = float(normalise(point["returns"]).mean())
+    for name in ("stochastic", "coarse_only"):
+        if f"{name}_returns" in body:
+            body[f"{name}_normalized_mean"] = float(normalise(body[f"{name}_returns"]).mean())
     last = normalise(body["returns"])
     best = max(body["curve"], key=lambda p: p["normalized_mean"])
     return {
@@ -333,18 +346,22 @@ def write_report(runs: list[dict], grid: str) -> None:
     ours = [a for a in algos if a in VARIANTS]
     if ours:
         lines += ["## Action error at the last checkpoint (MSE vs the dataset's actions on 4096 fixed windows, [-1, 1] units)",
-                  "", "| algorithm | dataset | seeds | coarse MSE | refined MSE | curve (normalised, per eval) |",
-                  "|---|---|---|---|---|---|"]
+                  "", "| algorithm | dataset | seeds | coarse MSE | refined MSE | last, stochastic sampler | "
+                  "last, refiner bypassed | curve (normalised, per eval) |", "|---|---|---|---|---|---|---|---|"]
         for algo in ours:
             for ds in datasets:
                 rs = _per_seed(sel, algo, ds)
                 if not rs:
                     continue
                 coarse = np.mean([r["curve"][-1]["coarse_mse"] for r in rs])
+                stoch = [r["stochastic_normalized_mean"] for r in rs if "stochastic_normalized_mean" in r]
+                bypass = [r["coarse_only_normalized_mean"] for r in rs if "coarse_only_normalized_mean" in r]
                 refined = [r["curve"][-1]["refined_mse"] for r in rs if "refined_mse" in r["curve"][-1]]
                 curve = np.mean([[p["normalized_mean"] for p in r["curve"]] for r in rs], axis=0)
                 lines.append(f"| {LABELS.get(algo, algo)} | {ds} | {len(rs)} | {coarse:.4f} | "
                              + (f"{np.mean(refined):.4f}" if refined else "—") + " | "
+                             + (f"{np.mean(stoch):.1f}" if stoch else "—") + " | "
+                             + (f"{np.mean(bypass):.1f}" if bypass else "—") + " | "
                              + " ".join(f"{v:.0f}" for v in curve) + " |")
         lines.append("")
     sweeps = [r for r in sel if r.get("target_sweep")]
