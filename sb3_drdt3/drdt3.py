@@ -101,8 +101,8 @@ class DRDT3(BaseAlgorithm):
         recent Intel CPUs, tensor cores on CUDA). Master weights, optimizer state, the diffusion
         noise and the losses stay fp32. Falls back to fp32 with a warning where bf16 is unsupported.
     :param compile: compile the training step's forward and loss with ``torch.compile`` (once per
-        batch shape; the first step takes a minute or more on CPU). Acting is compiled separately by
-        ``model.policy.compile()``.
+        batch shape; the first step takes a minute or more on CPU) and the acting path (what
+        ``model.policy.compile()`` does: once per number of envs). Acting always runs in fp32.
     :param refiner: ``"diffusion"`` (DRDT3) or ``None`` (DT3 / DT: the coarse action is the action).
     :param target_return: the return-to-go each evaluation episode starts from. ``None``: the
         paper's rule, ``rtg_scale_factor * max dataset return`` (``max / rtg_scale_factor`` if the
@@ -250,6 +250,8 @@ class DRDT3(BaseAlgorithm):
             **policy_kwargs,
         )
         self.policy = self.policy.to(self.device)
+        if self.compile:
+            self.policy.compile()  # acting too: predict goes through the policy's __call__ (compiled per n_envs)
         if self.target_return is not None:
             self.policy.set_target_return(self.target_return)
         if self._buffer is not None:

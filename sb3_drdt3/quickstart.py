@@ -11,7 +11,9 @@ is not in the local store.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import io
 import json
 import os
 import platform
@@ -88,8 +90,9 @@ def build_quickstart_dataset(
         description=f"{QUICKSTART_ENV}, linear balancing controller with per-episode action noise "
         f"{NOISE_LEVELS} (None: uniform random), one level per quarter of the episodes.",
     )
-    for part in parts:
-        minari.delete_dataset(part)
+    with contextlib.redirect_stdout(io.StringIO()):  # Minari prints "Dataset ... deleted!" per part
+        for part in parts:
+            minari.delete_dataset(part)
     return dataset
 
 
@@ -142,8 +145,9 @@ def run_quickstart(
         # A small model suffices here and fits the CPU budget; the paper's sizes are the defaults.
         # The learning rate decays linearly from 1e-3 to 1e-4: at a constant 1e-3 both models reach
         # 1000 within 600 steps and then oscillate (a late drop can land on the final evaluation).
+        # bf16 autocast: the training fast path (fp32 with a warning where the CPU lacks bf16).
         kwargs = dict(batch_size=256, warmup_steps=100, learning_rate=LinearSchedule(1e-3, 1e-4, 1.0),
-                      return_scale=100.0)
+                      return_scale=100.0, precision="bf16")
         policy_kwargs = dict(embed_dim=64, n_heads=1)
     else:
         _ensure_minari_dataset(dataset)
