@@ -65,7 +65,7 @@ import gymnasium as gym
 import minari
 import optuna
 from gymnasium.envs.registration import EnvSpec
-from stable_baselines3.common.vec_env import VecEnv, is_vecenv_wrapped
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_drdt3.data import TrajectoryBuffer
 from sb3_drdt3.data._minari import dataset_exists, env_specs, load_minari
@@ -645,7 +645,8 @@ def _offline_test_env(
             kwargs["env_kwargs"] = _eval_env_kwargs(yaml_eval_env_kwargs, cli_env_kwargs, {})
         env = create_test_env(env_id, **kwargs)
         # The reward feedback must be the outermost wrapper (the policy reads it from observations).
-        return env if is_vecenv_wrapped(env, VecRewardFeedback) else VecRewardFeedback(env)
+        # outermost, as DRDT3._wrap_env: an inner VecRewardFeedback's tags do not reach predict
+        return env if isinstance(env, VecRewardFeedback) else VecRewardFeedback(env)
 
     return create
 
