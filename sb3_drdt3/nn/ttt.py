@@ -172,27 +172,29 @@ class TTTLinear(nn.Module):
 
         count = real.view(B, 1, n, C).cumsum(dim=-1).clamp_min(1)  # real tokens so far in the chunk
         token_scale = (1.0 / count.to(x.dtype) + self.learnable_token_idx[count - 1]).clamp_min(0.0)
-        return q, k, v, lr, token_scale
+        # Under bf16 autocast the projections come out in bf16: the inner loop then runs in bf16 too, with
+        # its parameters cast once (mixed bf16/fp32 elementwise ops take torch's slow path on CPU).
+        dtype = q.dtype
+        return q, k, v, lr.to(dtype), token_scale.to(dtype)
 
     def _grad_wrt_z(self, z: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """dloss/dz for the pre-activation ``z = k W + b`` of the inner model. All (B,H,C,d)."""
         if self.inner == "ln_residual":
-            return _layer_norm_l2_grad(z, v - k, self.ttt_norm_weight, self.ttt_norm_bias)
+            return _layer_norm_l2_grad(z, v - k, self.ttt_norm_weight.to(z.dtype), self.ttt_norm_bias.to(z.dtype))
         return z - v
 
     def _readout(self, q: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Inner model output f(q) from its pre-activation ``z = q W + b``."""
         if self.inner == "ln_residual":
-            return torch.addcmul(
-                q + self.ttt_norm_bias, self.ttt_norm_weight, F.layer_norm(z, z.shape[-1:], eps=_LN_EPS)
-            )
+            weight, bias = self.ttt_norm_weight.to(q.dtype), self.ttt_norm_bias.to(q.dtype)
+            return torch.addcmul(q + bias, weight, F.layer_norm(z, z.shape[-1:], eps=_LN_EPS).to(q.dtype))
         return z
 
     # ------------------------------------------------------------------ the two forms
     def _dual(self, q, k, v, lr, token_scale) -> torch.Tensor:
         """Mini-batch dual form: per chunk only matmuls. Returns f outputs (B,H,n,C,d)."""
         n = q.shape[2]
-        W, b = self.W0, self.b0  # broadcast over the batch until the first update
+        W, b = self.W0.to(q.dtype), self.b0.to(q.dtype)  # broadcast over the batch until the first update
         outs = []
         # unbind (not indexing): its backward is one stack, not zero-filled buffers per chunk
         for c, (qc, kc, vc, lr_c, scale_c) in enumerate(
