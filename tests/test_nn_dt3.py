@@ -9,14 +9,6 @@ OBS, ACT, K = 5, 3, 6
 MODELS = ["attention_ttt", "gpt", "attention_mamba"]
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def make(sequence_model: str, **kwargs) -> DT3Network:
     torch.manual_seed(0)
     kwargs = {"embed_dim": 32, "n_heads": 2, "n_layers": 2, "max_timestep": 50, **kwargs}
@@ -145,3 +137,31 @@ def test_dt3_learns_to_imitate():
         opt.step()
         losses.append(loss.item())
     assert sum(losses[-10:]) / 10 < 0.35 * sum(losses[:10]) / 10
+
+
+@pytest.mark.parametrize("sequence_model", ["attention_ttt", "gpt"])
+def test_init_is_nanogpt_for_every_linear_and_embedding(sequence_model):
+    net = make(sequence_model, embed_dim=64, max_timestep=500)
+    checked = 0
+    for name, module in net.named_modules():
+        if isinstance(module, (torch.nn.Linear, torch.nn.Embedding)):
+            w = module.weight.detach()
+            tol = 5 * 0.02 / w.numel() ** 0.5  # 5 standard errors of N(0, 0.02) samples
+            assert abs(float(w.std()) - 0.02) < tol and abs(float(w.mean())) < tol, name
+            bias = getattr(module, "bias", None)
+            assert bias is None or torch.equal(bias, torch.zeros_like(bias)), name
+            checked += 1
+    assert checked >= 6  # embeddings (3 Linear + timestep table), attention, head, ...
+
+
+def test_mamba_keeps_its_own_init():
+    net = make("attention_mamba", embed_dim=64)
+    mamba = net.blocks[0].mamba
+    fan_in = mamba.in_proj.in_features
+    # PyTorch's default Linear init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), std 1/sqrt(3 fan_in) (not 0.02)
+    assert abs(float(mamba.in_proj.weight.std()) - (3 * fan_in) ** -0.5) < 0.01
+    delta = torch.nn.functional.softplus(mamba.dt_proj.bias.detach())
+    assert float(delta.min()) >= 1e-3 * 0.999 and float(delta.max()) <= 0.1 * 1.001
+    assert torch.allclose(-torch.exp(mamba.A_log[0]), -torch.arange(1.0, mamba.d_state + 1))
+    # the attention in front of it follows the stack's init
+    assert abs(float(net.blocks[0].attn.c_attn.weight.std()) - 0.02) < 0.003

@@ -32,9 +32,7 @@ class CausalSelfAttention(nn.Module):
             "causal", torch.ones(max_len, max_len, dtype=torch.bool).tril(), persistent=False
         )
         self.register_buffer("eye", torch.eye(max_len, dtype=torch.bool), persistent=False)
-        for lin in (self.c_attn, self.c_proj):
-            nn.init.normal_(lin.weight, std=0.02)
-            nn.init.zeros_(lin.bias)
+        # (weights: DT3Network._init_weights, nanoGPT's N(0, 0.02))
 
     def _attn_mask(self, mask: torch.Tensor) -> torch.Tensor:
         """(B,L) key-padding mask -> (B,1,L,L) boolean mask, True = may attend."""

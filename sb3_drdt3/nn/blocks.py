@@ -26,10 +26,7 @@ class MLP(nn.Module):
         self.c_fc = nn.Linear(d_model, 4 * d_model)
         self.gelu = nn.GELU()
         self.c_proj = nn.Linear(4 * d_model, d_model)
-        self.dropout = Dropout(dropout)
-        for lin in (self.c_fc, self.c_proj):
-            nn.init.normal_(lin.weight, std=0.02)
-            nn.init.zeros_(lin.bias)
+        self.dropout = Dropout(dropout)  # (weights: DT3Network._init_weights, nanoGPT's N(0, 0.02))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.dropout(self.c_proj(self.gelu(self.c_fc(x))))

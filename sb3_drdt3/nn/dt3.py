@@ -7,6 +7,8 @@ from torch import nn
 
 from .blocks import AttentionMambaBlock, AttentionTTTBlock, GPTBlock
 from .dropout import Dropout
+from .mamba import MambaLayer
+from .ttt import TTTLinear
 from .utils import num_parameters
 
 SEQUENCE_MODELS = ("attention_ttt", "gpt", "attention_mamba")
@@ -62,10 +64,6 @@ class DT3Network(nn.Module):
         self.embed_state = nn.Linear(obs_dim, embed_dim)
         self.embed_action = nn.Linear(act_dim, embed_dim)
         self.embed_timestep = nn.Embedding(max_timestep, embed_dim)
-        for module in (self.embed_return, self.embed_state, self.embed_action, self.embed_timestep):
-            nn.init.normal_(module.weight, std=0.02)
-        for module in (self.embed_return, self.embed_state, self.embed_action):
-            nn.init.zeros_(module.bias)
         self.embed_ln = nn.LayerNorm(embed_dim)
         self.drop = Dropout(dropout)
 
@@ -84,8 +82,22 @@ class DT3Network(nn.Module):
         self.blocks = nn.ModuleList(blocks)
         self.ln_f = nn.LayerNorm(embed_dim)
         self.action_head = nn.Linear(embed_dim, act_dim)
-        nn.init.normal_(self.action_head.weight, std=0.02)
-        nn.init.zeros_(self.action_head.bias)
+        self.apply(self._init_weights)
+        for module in self.modules():
+            if isinstance(module, (TTTLinear, MambaLayer)):
+                module.reset_parameters()  # their own init: TTT's inner state, Mamba's S4D step sizes
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        """nanoGPT's init of the whole stack: N(0, 0.02) weights of every Linear and Embedding, zero biases.
+
+        (TTT-Linear and Mamba layers are reset with their own init afterwards; the refiner's DiT-style
+        adaLN-Zero init is :meth:`sb3_drdt3.nn.NoiseApproximator.initialize_weights`.)
+        """
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, std=0.02)
+        if isinstance(module, nn.Linear) and module.bias is not None:
+            nn.init.zeros_(module.bias)
 
     def embed(
         self,

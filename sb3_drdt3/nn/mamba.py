@@ -49,11 +49,21 @@ class MambaLayer(nn.Module):
         )
         self.D = nn.Parameter(torch.ones(self.d_inner))
         self.out_proj = nn.Linear(self.d_inner, d_model, bias=False)
+        self.dt_min, self.dt_max = dt_min, dt_max
+        self.reset_parameters()
 
-        # S4D-style step-size init: delta = softplus(bias) is log-uniform in [dt_min, dt_max].
+    def reset_parameters(self) -> None:
+        """Mamba's init: PyTorch's default for the projections and the convolution, A = -(1..N) per
+        channel, D = 1, and S4D-style step sizes: ``delta = softplus(dt_proj.bias)`` log-uniform in
+        ``[dt_min, dt_max]``."""
+        for module in (self.in_proj, self.conv1d, self.x_proj, self.out_proj):
+            module.reset_parameters()
+        with torch.no_grad():
+            self.A_log.copy_(torch.log(torch.arange(1, self.d_state + 1, dtype=torch.float32)).repeat(self.d_inner, 1))
+            self.D.fill_(1.0)
         nn.init.uniform_(self.dt_proj.weight, -(self.dt_rank**-0.5), self.dt_rank**-0.5)
-        dt = torch.exp(torch.rand(self.d_inner) * (math.log(dt_max) - math.log(dt_min)) + math.log(dt_min))
-        dt = dt.clamp_min(1e-4)
+        log_min, log_max = math.log(self.dt_min), math.log(self.dt_max)
+        dt = torch.exp(torch.rand(self.d_inner) * (log_max - log_min) + log_min).clamp_min(1e-4)
         with torch.no_grad():
             self.dt_proj.bias.copy_(dt + torch.log(-torch.expm1(-dt)))  # inverse softplus
 
