@@ -14,15 +14,6 @@ from sb3_drdt3.nn import (
 D, NH, L = 32, 2, 18
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: threads only add contention on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _ttt_block():
     block = AttentionTTTBlock(D, NH, dropout=0.1, ttt_kwargs={"mini_batch_size": 8})
     with torch.no_grad():  # make the inner updates matter

@@ -11,14 +11,6 @@ from sb3_drdt3.nn.noise_approximator import AdaLNBlock, GatedMLP, NoiseApproxima
 A = 3
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def perturb(module: torch.nn.Module, std: float = 0.3, seed: int = 0) -> None:
     """Move every parameter off its (partly zero) initialisation."""
     g = torch.Generator().manual_seed(seed)

@@ -9,15 +9,6 @@ from sb3_drdt3.nn import TTTLinear
 D, H = 16, 2
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: threads only add contention on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def make_layer(inner: str, mini_batch_size: int, seed: int = 0) -> TTTLinear:
     """A float64 layer whose inner updates are large enough to matter (O(1) outputs, big lr)."""
     torch.manual_seed(seed)

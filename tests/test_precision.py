@@ -17,7 +17,6 @@ import sb3_drdt3.drdt3 as drdt3_module
 from sb3_drdt3 import DRDT3, DT, DT3
 from sb3_drdt3.data import TrajectoryBuffer
 
-th.set_num_threads(1)
 OBS, ACT, EP = 5, 2, 40
 BF16 = drdt3_module.bf16_support(th.device("cpu"))[0]
 needs_bf16 = pytest.mark.skipif(not BF16, reason="this CPU/torch has no fast bf16")

@@ -24,12 +24,11 @@ import yaml
 from stable_baselines3.common import save_util
 from stable_baselines3.common.callbacks import CheckpointCallback
 from stable_baselines3.common.utils import LinearSchedule
-from test_reliability import ToyEnv, tiny_model, toy_episodes
+from toys import ToyEnv, tiny_model, toy_episodes
 
 from sb3_drdt3 import DRDT3, DT
 from sb3_drdt3.serialization import ModelFileError, UnsafeModelError, load_zoo_yaml
 
-th.set_num_threads(1)
 N_KILLS = 20
 
 
@@ -339,7 +338,7 @@ def test_seeded_training_is_identical_across_processes(tmp_path):
 
     script = (
         "import sys, torch as th; sys.path.insert(0, sys.argv[1]); th.set_num_threads(1)\n"
-        "from test_reliability import tiny_model\n"
+        "from toys import tiny_model\n"
         "m = tiny_model(); m.learn(10, log_interval=None)\n"
         "th.save(th.cat([p.detach().flatten() for p in m.policy.parameters()]), sys.argv[2])\n"
     )
