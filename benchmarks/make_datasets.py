@@ -36,18 +36,19 @@ import minari
 import numpy as np
 import torch
 
-from sb3_drdt3.data import collect_dataset, concatenate_datasets, load_trajectories, replay_buffer_to_minari
-from sb3_drdt3.data._minari import dataset_exists, minari_root
+from sb3_drdt3.data import (
+    D4RL_REF_SCORES,
+    collect_dataset,
+    concatenate_datasets,
+    dataset_exists,
+    load_trajectories,
+    minari_root,
+    replay_buffer_to_minari,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 NAMESPACE = "d4rl-local"
 
-#: D4RL normalisation constants (random, expert) from d4rl/infos.py.
-REF_SCORES = {
-    "hopper": (-20.272305, 3234.3),
-    "halfcheetah": (-280.178953, 12135.0),
-    "walker2d": (1.629008, 4592.3),
-}
 ENV_IDS = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "halfcheetah": "HalfCheetah-v5"}
 
 #: name -> (env, kind, behaviour file, algorithm)
@@ -90,7 +91,7 @@ def build(name: str, args: argparse.Namespace, built: set[str]) -> None:
         return
     env_name, kind, filename, algorithm = DATASETS[name]
     target = dataset_id(name)
-    ref_min, ref_max = REF_SCORES[env_name]
+    ref_min, ref_max = D4RL_REF_SCORES[env_name]
     if dataset_exists(target) and not args.overwrite:
         print(f"{target}: exists, kept (--overwrite to rebuild)", flush=True)
         built.add(name)

@@ -157,7 +157,7 @@ def _dataset() -> tuple[Any, str]:
 
 def _rollouts_from(model: Any, n_envs: Sequence[int], n_steps: int) -> dict[int, tuple]:
     """Real observation sequences: env i follows dataset episode i (of at least n_steps + 1 steps)."""
-    buffer = model._get_buffer()
+    buffer = model.setup_dataset()
     long = np.flatnonzero(buffer.episode_lengths >= n_steps + 1)
     if len(long) == 0:
         return synthetic_rollouts(model, n_envs, n_steps)

@@ -22,7 +22,6 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import (
     BaseCallback,
@@ -36,15 +35,21 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_drdt3.data import DatasetError, TrajectoryBatch, TrajectoryBuffer, load_trajectories
+from sb3_drdt3.data import (
+    DatasetError,
+    TrajectoryBatch,
+    TrajectoryBuffer,
+    check_action_space,
+    load_trajectories,
+)
+from sb3_drdt3.data.checks import actions_outside
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
 from sb3_drdt3.serialization import atomic_target, prepare_load
 from sb3_drdt3.wrappers import VecRewardFeedback
 
 SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
 
-# How far outside the action bounds a dataset action may lie (float noise) before it is an error.
-_ACTION_BOUND_TOLERANCE = 1e-3
+_UNSET: Any = object()  # (an argument not given)
 
 
 def bf16_support(device: th.device) -> tuple[bool, str]:
@@ -103,10 +108,12 @@ class DRDT3(BaseAlgorithm):
     :param compile: compile the training step's forward and loss with ``torch.compile`` (once per
         batch shape; the first step takes a minute or more on CPU) and the acting path (what
         ``model.policy.compile()`` does: once per number of envs). Acting always runs in fp32.
-    :param refiner: ``"diffusion"`` (DRDT3) or ``None`` (DT3 / DT: the coarse action is the action).
-    :param target_return: the return-to-go each evaluation episode starts from. ``None``: the
-        paper's rule, ``rtg_scale_factor * max dataset return`` (``max / rtg_scale_factor`` if the
-        best return is negative).
+    :param refiner_type: ``"diffusion"`` (DRDT3) or ``None`` (DT3 / DT: the coarse action is the
+        action). The refiner *module* is ``model.policy.refiner``.
+    :param target_return: the return-to-go each evaluation episode starts from (kept in the policy's
+        ``target_return`` buffer, see :attr:`target_return`). ``None``: the paper's rule,
+        ``rtg_scale_factor * max dataset return`` (``max / rtg_scale_factor`` if the best return is
+        negative), applied by :meth:`setup_dataset`.
     :param rtg_scale_factor: eta of that rule.
     :param return_scale: returns-to-go are divided by this inside the network (1000 for MuJoCo).
     :param warmup_steps: linear learning-rate warm-up, in gradient steps.
@@ -120,6 +127,7 @@ class DRDT3(BaseAlgorithm):
         ``n_layers``, ``sequence_model``, ``refiner_kwargs``, ...).
     :param stats_window_size: SB3's window for rollout statistics (unused by offline training).
     :param _init_setup_model: build the networks at once (``load`` passes False).
+    :param refiner: the old name of ``refiner_type`` (still accepted, e.g. as an rl-zoo YAML key).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -143,7 +151,7 @@ class DRDT3(BaseAlgorithm):
         refiner_stop_gradient: bool = False,
         precision: str = "fp32",
         compile: bool = False,
-        refiner: str | None = "diffusion",
+        refiner_type: str | None = "diffusion",
         target_return: float | None = None,
         rtg_scale_factor: float = 1.0,
         return_scale: float = 1000.0,
@@ -157,25 +165,33 @@ class DRDT3(BaseAlgorithm):
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         _init_setup_model: bool = True,
+        refiner: Any = _UNSET,
     ) -> None:
+        if refiner is not _UNSET:
+            refiner_type = refiner
         if dt3_loss not in ("l1", "l2", None):
             raise ValueError(f"dt3_loss must be 'l1', 'l2' or None, got {dt3_loss!r}.")
-        if refiner not in ("diffusion", None):
-            raise ValueError(f"refiner must be 'diffusion' or None, got {refiner!r}.")
+        if refiner_type not in ("diffusion", None):
+            raise ValueError(f"refiner_type must be 'diffusion' or None, got {refiner_type!r}.")
         if dt3_loss_reduction not in ("sum", "mean"):
             raise ValueError(f"dt3_loss_reduction must be 'sum' (the paper) or 'mean', got {dt3_loss_reduction!r}.")
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}.")
-        if refiner is None and dt3_loss is None:
+        if refiner_type is None and dt3_loss is None:
             raise ValueError("Without a refiner the DT3 loss is the only loss: set dt3_loss='l1' or 'l2'.")
 
         self.dataset = dataset
         self.seed = seed
         # Whether the timestep-embedding size was chosen by the user (else it follows the dataset).
         self._max_timestep_given = "max_timestep" in (policy_kwargs or {})
+        # The loaded training data, and whether setup_dataset has checked it and initialised from it.
         self._buffer: TrajectoryBuffer | None = None
+        self._dataset_ready = False
+        # True while the target return is to follow the paper's rule once the dataset is set up.
+        self._target_return_rule = target_return is None
         if env is None and dataset is not None:
-            env = self._get_buffer().make_env(eval_env=True)
+            self._buffer = self._load_dataset(dataset)
+            env = self._buffer.make_env(eval_env=True)
 
         super().__init__(
             policy=policy,
@@ -189,11 +205,8 @@ class DRDT3(BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        if self.env is not None and not isinstance(self.action_space, spaces.Box):
-            raise ValueError(
-                f"DRDT3 needs a continuous Box action space, got {self.action_space}. Discrete "
-                "actions are not supported: use a continuous-control env and dataset."
-            )
+        if self.env is not None:
+            check_action_space(self.action_space)
         self.batch_size = batch_size
         self.context_len = context_len
         self.n_diffusion_steps = n_diffusion_steps
@@ -203,8 +216,7 @@ class DRDT3(BaseAlgorithm):
         self.refiner_stop_gradient = refiner_stop_gradient
         self.precision = precision
         self.compile = compile
-        self.refiner = refiner
-        self.target_return = target_return
+        self.refiner_type = refiner_type
         self.rtg_scale_factor = rtg_scale_factor
         self.return_scale = return_scale
         self.warmup_steps = warmup_steps
@@ -222,6 +234,10 @@ class DRDT3(BaseAlgorithm):
                     "environment spec (a Minari dataset built with its env) and env=None."
                 )
             self._setup_model()
+            if target_return is not None:
+                self.policy.set_target_return(target_return)
+            if self._buffer is not None:
+                self.setup_dataset()
 
     # ------------------------------------------------------------------ set-up
     def _setup_model(self) -> None:
@@ -230,6 +246,7 @@ class DRDT3(BaseAlgorithm):
         for name, old in (("dt3_loss_reduction", "mean"), ("refiner_stop_gradient", False),
                           ("precision", "fp32"), ("compile", False)):
             self.__dict__.setdefault(name, old)
+        self._load_legacy_attributes()
         self._amp_dtype = self._resolve_precision()
         self._compiled_losses = None
         self.set_random_seed(self.seed)
@@ -243,7 +260,7 @@ class DRDT3(BaseAlgorithm):
             self.action_space,
             self.lr_schedule,
             context_len=self.context_len,
-            refiner=self.refiner,
+            refiner_type=self.refiner_type,
             n_diffusion_steps=self.n_diffusion_steps,
             return_scale=self.return_scale,
             optimizer_kwargs=optimizer_kwargs,
@@ -252,10 +269,14 @@ class DRDT3(BaseAlgorithm):
         self.policy = self.policy.to(self.device)
         if self.compile:
             self.policy.compile()  # acting too: predict goes through the policy's __call__ (compiled per n_envs)
-        if self.target_return is not None:
-            self.policy.set_target_return(self.target_return)
-        if self._buffer is not None:
-            self._init_from_buffer(self._buffer)
+
+    def _load_legacy_attributes(self) -> None:
+        """Attributes of zips saved before 0.3 under other names (``load`` puts them in ``__dict__``)."""
+        attrs = self.__dict__
+        if "refiner" in attrs:  # the refiner's type was the attribute `refiner` (now the policy's module only)
+            attrs["refiner_type"] = attrs.pop("refiner")
+        if "target_return" in attrs:  # a float synced into the policy's buffer (which the zip's weights hold)
+            attrs["_target_return_rule"] = attrs.pop("target_return") is None
 
     def _default_max_timestep(self) -> int:
         """Timestep-embedding size: the dataset's longest episode, else the env's time limit, else 1000."""
@@ -265,26 +286,71 @@ class DRDT3(BaseAlgorithm):
         limit = getattr(spec, "max_episode_steps", None)
         return int(limit) if limit else 1000
 
+    # ------------------------------------------------------------------ the dataset handshake
+    def setup_dataset(self, source: Any = None) -> TrajectoryBuffer:
+        """Load the training data, check it against the model and initialise from it, once.
+
+        ``learn`` calls it (a no-op after the first time); call it yourself to load or check the data
+        before training, or to switch to another dataset. It
+
+        - loads ``source`` (anything ``dataset=`` takes; ``None``: ``self.dataset``, loaded on the first
+          call only; a new ``source`` becomes ``self.dataset``);
+        - checks its observation and action spaces against the model's, and that its actions lie in
+          the action bounds;
+        - sizes the timestep table, once: a model whose policy was built before the data was seen,
+          with the table's size guessed (the env's time limit) rather than given
+          (``policy_kwargs=dict(max_timestep=...)``), is rebuilt with one row per step of the longest
+          episode, before any training (the same network as a model given the data at construction);
+        - stores the observation statistics (unless set already: a trained or loaded model keeps its
+          own), the dataset's reference scores, and the target return by the paper's rule when none
+          was chosen.
+
+        :return: the loaded :class:`~sb3_drdt3.data.TrajectoryBuffer`.
+        :raises DatasetError: no dataset, an unreadable one, or one that does not fit the model.
+        """
+        if source is None and self._dataset_ready:
+            return self._buffer  # type: ignore[return-value]
+        if source is not None:
+            self.dataset = source
+            self._buffer = self._load_dataset(source)
+        buffer = self._get_buffer()
+        if (
+            not bool(self.policy.stats_initialized)
+            and not self._max_timestep_given
+            and buffer.max_timestep != self.policy.max_timestep
+        ):
+            target = None if self._target_return_rule else self.target_return
+            self.policy_kwargs["max_timestep"] = int(buffer.max_timestep)
+            self._setup_model()
+            if target is not None:
+                self.policy.set_target_return(target)
+        self._init_from_buffer(buffer)
+        self._dataset_ready = True
+        return buffer
+
+    def _load_dataset(self, source: Any) -> TrajectoryBuffer:
+        if isinstance(source, TrajectoryBuffer):
+            return source
+        if source is None:
+            raise DatasetError(
+                "DRDT3 learns from a fixed dataset and none was given: pass dataset=... to "
+                "DRDT3(...) or to DRDT3.load(path, env=env, dataset=...), or call model.setup_dataset(source)."
+            )
+        return load_trajectories(source, seed=self.seed or 0)
+
     def _get_buffer(self) -> TrajectoryBuffer:
-        """The training data, loaded from ``self.dataset`` on first use."""
+        """The training data, loaded from ``self.dataset`` on first use (unchecked: see :meth:`setup_dataset`)."""
         if self._buffer is None:
-            if isinstance(self.dataset, TrajectoryBuffer):
-                self._buffer = self.dataset
-                return self._buffer
-            if self.dataset is None:
-                raise DatasetError(
-                    "DRDT3 learns from a fixed dataset and none was given: pass dataset=... to "
-                    "DRDT3(...) or to DRDT3.load(path, env=env, dataset=...)."
-                )
-            self._buffer = load_trajectories(self.dataset, seed=self.seed or 0)
+            self._buffer = self._load_dataset(self.dataset)
         return self._buffer
 
     def _init_from_buffer(self, buffer: TrajectoryBuffer) -> None:
-        """Check the dataset against the model's spaces; store statistics and the target return."""
+        """Check the dataset against the model's spaces; store statistics, reference scores and the
+        target return (the part of :meth:`setup_dataset` after loading)."""
         buffer.check_env(self.observation_space, self.action_space)
         low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)
-        excess = max(float(np.max(buffer.actions - high)), float(np.max(low - buffer.actions)))
-        if excess > _ACTION_BOUND_TOLERANCE:
+        if actions_outside(buffer.actions, low, high).any():
+            excess = max(float(np.max(buffer.actions - high)), float(np.max(low - buffer.actions)))
             raise DatasetError(
                 f"Dataset actions lie up to {excess:.4g} outside the action space bounds "
                 f"[{low}, {high}]: the dataset does not come from this env's action space. "
@@ -300,11 +366,10 @@ class DRDT3(BaseAlgorithm):
         if not bool(self.policy.stats_initialized):
             self.policy.set_statistics(buffer.obs_mean, buffer.obs_std)
         self.ref_min_score, self.ref_max_score = buffer.ref_min_score, buffer.ref_max_score
-        if self.target_return is None:
+        if self._target_return_rule:
             best = float(np.max(buffer.episode_returns))
             eta = self.rtg_scale_factor
-            self.target_return = best * eta if best >= 0 else best / eta
-        self.policy.set_target_return(self.target_return)
+            self.set_target_return(best * eta if best >= 0 else best / eta)
 
     # ------------------------------------------------------------------ env handling
     @staticmethod
@@ -327,10 +392,34 @@ class DRDT3(BaseAlgorithm):
             env = gym.make(env)
         return self._wrap_env(env, self.verbose)
 
+    @property
+    def target_return(self) -> float | None:
+        """The return-to-go every new episode starts from: the policy's ``target_return`` buffer (saved
+        with the weights). ``None`` until chosen or set from the dataset by the paper's rule
+        (:meth:`setup_dataset`). Setting ``None`` goes back to the rule."""
+        if self.__dict__.get("_target_return_rule", True) or self.__dict__.get("policy") is None:
+            return None
+        return float(self.policy.target_return.item())
+
+    @target_return.setter
+    def target_return(self, value: float | None) -> None:
+        if value is not None:
+            self.set_target_return(value)
+            return
+        self._target_return_rule = True
+        if self._dataset_ready:
+            self._init_from_buffer(self._buffer)  # type: ignore[arg-type]
+
     def set_target_return(self, target_return: float) -> None:
         """Change the return-to-go new episodes start from (e.g. to sweep target returns)."""
-        self.target_return = float(target_return)
-        self.policy.set_target_return(self.target_return)
+        self.policy.set_target_return(float(target_return))
+        self._target_return_rule = False
+
+    @property
+    def refiner(self) -> str | None:
+        """Deprecated: :attr:`refiner_type` (the refiner *module* is ``model.policy.refiner``)."""
+        warnings.warn("DRDT3.refiner is now DRDT3.refiner_type.", DeprecationWarning, stacklevel=2)
+        return self.refiner_type
 
     # ------------------------------------------------------------------ learning
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
@@ -381,17 +470,7 @@ class DRDT3(BaseAlgorithm):
         of ``learn(a + b)`` with ``learn(b, reset_num_timesteps=False)`` equals ``learn(a + b)``. The
         warm-up counts gradient steps (``_n_updates``) and never restarts.
         """
-        buffer = self._get_buffer()
-        if (
-            not bool(self.policy.stats_initialized)
-            and not self._max_timestep_given
-            and buffer.max_timestep != self.policy.max_timestep
-        ):
-            # The policy was built before the (lazily loaded) dataset was seen: size its timestep
-            # embedding to the dataset's longest episode, once, before any training.
-            self.policy_kwargs["max_timestep"] = int(buffer.max_timestep)
-            self._setup_model()
-        self._init_from_buffer(buffer)
+        buffer = self.setup_dataset()
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
@@ -545,7 +624,7 @@ class DRDT3(BaseAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)
-        excluded = [*super()._excluded_save_params(), "_buffer", "_compiled_losses", "_amp_dtype"]
+        excluded = [*super()._excluded_save_params(), "_buffer", "_dataset_ready", "_compiled_losses", "_amp_dtype"]
         if not isinstance(self.dataset, (str, Path)):
             excluded.append("dataset")  # never pickle a dataset object into the zip
         return excluded
@@ -608,7 +687,9 @@ class DRDT3(BaseAlgorithm):
         :raises UnsafeModelError: the file asks for a type outside the allow-list (names the type).
         """
         source, custom_objects = prepare_load(path, custom_objects, trusted=trusted)
-        return super().load(
+        # (the target lives in the policy's weights, loaded after SB3 sets the kwargs: set it after them)
+        target = kwargs.pop("target_return", _UNSET)
+        model = super().load(
             source,
             env=env,
             device=device,
@@ -617,13 +698,16 @@ class DRDT3(BaseAlgorithm):
             force_reset=force_reset,
             **kwargs,
         )
+        if target is not _UNSET:
+            model.target_return = target
+        return model
 
 
 class DT3(DRDT3):
     """Decision TTT: DRDT3 without the diffusion refiner (the coarse action is the action, L1 loss)."""
 
     def __init__(self, policy: str | type[SeqPolicy], env: GymEnv | str | None = None, dataset: Any = None, **kwargs: Any):
-        kwargs.setdefault("refiner", None)
+        kwargs.setdefault("refiner_type", None)
         kwargs.setdefault("dt3_loss", "l1")
         super().__init__(policy, env, dataset, **kwargs)
 
@@ -632,7 +716,7 @@ class DT(DRDT3):
     """Decision Transformer: GPT-2 blocks, no refiner, MSE action loss (Chen et al., 2021)."""
 
     def __init__(self, policy: str | type[SeqPolicy], env: GymEnv | str | None = None, dataset: Any = None, **kwargs: Any):
-        kwargs.setdefault("refiner", None)
+        kwargs.setdefault("refiner_type", None)
         kwargs.setdefault("dt3_loss", "l2")
         kwargs.setdefault("dt3_loss_reduction", "mean")  # DT's MSE: the mean over action dimensions too
         policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})

@@ -9,13 +9,9 @@ import numpy as np
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.type_aliases import GymEnv
 
-# D4RL's normalisation constants (d4rl/infos.py): (random score, expert score) per env family.
-D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
-    "hopper": (-20.272305, 3234.3),
-    "halfcheetah": (-280.178953, 12135.0),
-    "walker2d": (1.629008, 4592.3),
-    "ant": (-325.6, 3879.7),
-}
+from sb3_drdt3.data.d4rl import D4RL_REF_SCORES, d4rl_normalized_score
+
+__all__ = ["D4RL_REF_SCORES", "EvaluationResult", "evaluate", "reference_scores"]
 
 
 @dataclass
@@ -92,7 +88,7 @@ def evaluate(
                 return_episode_rewards=True, warn=False,
             )
             returns, lengths = np.asarray(returns, dtype=np.float64), np.asarray(lengths)
-            norm = None if ref_min is None else 100.0 * (returns - ref_min) / (ref_max - ref_min)
+            norm = None if ref_min is None else d4rl_normalized_score(returns, ref_min, ref_max)
             results.append(
                 EvaluationResult(
                     target_return=float(target),

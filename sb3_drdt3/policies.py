@@ -20,9 +20,12 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.common.utils import get_device
 
-from sb3_drdt3.data import flatten_observation, flatten_space
+from sb3_drdt3.data import check_action_space, flatten_observation, flatten_space
+from sb3_drdt3.fast_acting import fast_actor
 from sb3_drdt3.nn import DiffusionRefiner, DT3Network
+from sb3_drdt3.serialization import load_policy_file
 from sb3_drdt3.wrappers import get_prev_rewards
 
 REFINER_CONDITIONS = ("coarse", "coarse_state", "coarse_hidden")
@@ -60,7 +63,8 @@ class SeqPolicy(BasePolicy):
     :param ttt_inner: TTT inner model, ``"ln_residual"`` (reference TTT-Linear) or ``"wx"`` (paper's f(x)=Wx).
     :param ttt_mini_batch_size: TTT mini-batch size (``None``: the whole 3K-token context, one chunk).
     :param ttt_n_heads: TTT heads (``None``: ``n_heads``, the paper's tied heads).
-    :param refiner: ``"diffusion"`` (DRDT3) or ``None`` (the coarse action is the action: DT3/DT).
+    :param refiner_type: ``"diffusion"`` (DRDT3) or ``None`` (the coarse action is the action: DT3/DT);
+        the module it builds is :attr:`refiner`.
     :param n_diffusion_steps: N, the diffusion steps of the refiner.
     :param refiner_condition: what the refiner is conditioned on besides the diffusion step:
         ``"coarse"`` (the paper: DT3's coarse action only), ``"coarse_state"`` (also the current
@@ -88,7 +92,7 @@ class SeqPolicy(BasePolicy):
         ttt_inner: str = "ln_residual",
         ttt_mini_batch_size: int | None = None,
         ttt_n_heads: int | None = None,
-        refiner: str | None = "diffusion",
+        refiner_type: str | None = "diffusion",
         n_diffusion_steps: int = 5,
         refiner_kwargs: dict[str, Any] | None = None,
         refiner_condition: str = "coarse",
@@ -96,15 +100,9 @@ class SeqPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.AdamW,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
-        if not isinstance(action_space, spaces.Box):
-            raise ValueError(
-                f"DRDT3 needs a continuous Box action space, got {action_space}. "
-                "Discrete actions are not supported."
-            )
-        if not np.all(np.isfinite(action_space.low)) or not np.all(np.isfinite(action_space.high)):
-            raise ValueError(f"DRDT3 needs finite action bounds, got {action_space}.")
-        if refiner not in ("diffusion", None):
-            raise ValueError(f"refiner must be 'diffusion' or None, got {refiner!r}.")
+        check_action_space(action_space)
+        if refiner_type not in ("diffusion", None):
+            raise ValueError(f"refiner_type must be 'diffusion' or None, got {refiner_type!r}.")
         super().__init__(
             observation_space,
             action_space,
@@ -125,7 +123,7 @@ class SeqPolicy(BasePolicy):
         self.ttt_inner = ttt_inner
         self.ttt_mini_batch_size = ttt_mini_batch_size
         self.ttt_n_heads = ttt_n_heads
-        self.refiner_name = refiner
+        self.refiner_type = refiner_type
         self.n_diffusion_steps = n_diffusion_steps
         self.refiner_kwargs = dict(refiner_kwargs or {})
         if refiner_condition not in REFINER_CONDITIONS:
@@ -159,7 +157,7 @@ class SeqPolicy(BasePolicy):
             ttt_n_heads=self.ttt_n_heads,
         )
         self.refiner: DiffusionRefiner | None = None
-        if self.refiner_name == "diffusion":
+        if self.refiner_type == "diffusion":
             extra = {"coarse": 0, "coarse_state": self.obs_dim, "coarse_hidden": self.embed_dim}[self.refiner_condition]
             self.refiner = DiffusionRefiner(
                 self.act_dim, n_steps=self.n_diffusion_steps, **{"cond_dim": self.act_dim + extra, **self.refiner_kwargs}
@@ -180,8 +178,22 @@ class SeqPolicy(BasePolicy):
             kwargs.setdefault("fused", True)  # one kernel for all parameters: ~4x faster steps on CPU
         self.optimizer = self.optimizer_class(groups, lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
 
+    @classmethod
+    def load(cls, path: str | Any, device: th.device | str = "auto") -> SeqPolicy:  # type: ignore[override]
+        """SB3's ``BasePolicy.load`` (a file written by ``policy.save(path)``), safe: the file is read
+        with the allow-list of :mod:`sb3_drdt3.serialization` instead of ``torch.load(weights_only=False)``.
+
+        :raises UnsafeModelError: the file asks for a type outside the allow-list (it could run code).
+        """
+        device = get_device(device)
+        saved = load_policy_file(path, map_location=device)
+        model = cls(**saved["data"])
+        model.load_state_dict(saved["state_dict"])
+        return model.to(device)
+
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
+        data.pop("normalize_images", None)  # (SB3's image option: SeqPolicy takes flat float observations only)
         data.update(
             context_len=self.context_len,
             max_timestep=self.max_timestep,
@@ -193,7 +205,7 @@ class SeqPolicy(BasePolicy):
             ttt_inner=self.ttt_inner,
             ttt_mini_batch_size=self.ttt_mini_batch_size,
             ttt_n_heads=self.ttt_n_heads,
-            refiner=self.refiner_name,
+            refiner_type=self.refiner_type,
             n_diffusion_steps=self.n_diffusion_steps,
             refiner_kwargs=self.refiner_kwargs,
             refiner_condition=self.refiner_condition,
@@ -201,6 +213,11 @@ class SeqPolicy(BasePolicy):
             lr_schedule=self._dummy_schedule,
         )
         return data
+
+    @property
+    def refiner_name(self) -> str | None:
+        """(Old name of :attr:`refiner_type`.)"""
+        return self.refiner_type
 
     # ------------------------------------------------------------------ statistics and scaling
     def set_statistics(self, obs_mean: np.ndarray, obs_std: np.ndarray) -> None:
@@ -426,13 +443,7 @@ class SeqPolicy(BasePolicy):
         episode_start = _episode_start_flags(episode_start, n_envs)
         context = self.advance_context(context, obs, episode_start, rewards)
 
-        k = self.context_len
-        mask = np.arange(k)[None, :] >= (k - context.lengths)[:, None]
-        device = self.device  # (a property that walks the parameters: read it once)
-        with th.inference_mode():
-            # Through __call__ (forward calls act), so that `policy.compile()` speeds up acting.
-            scaled = self(*(th.as_tensor(x, device=device) for x in (*context[:4], mask)), deterministic=deterministic)
-        scaled_np = scaled.cpu().numpy()
+        scaled_np = self._act_on_context(context, deterministic).cpu().numpy()
         _check_finite_actions(self, scaled_np, context)
         context.actions[:, -1] = scaled_np
         actions = self.unscale_action(scaled_np.reshape((-1, *self.action_space.shape)))  # SB3's, in numpy
@@ -447,15 +458,30 @@ class SeqPolicy(BasePolicy):
         return actions, context
 
     def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
-        """One step from a fresh context (the first step of an episode); use :meth:`predict` for rollouts."""
+        """SB3's hook: the action ``(n, act_dim)`` in ``[-1, 1]`` (``squash_output``: SB3's
+        ``unscale_action`` maps it to the bounds, as :meth:`predict` does) for ``observation`` ``(n, ...)``
+        flattened, from a fresh context (the first step of an episode); use :meth:`predict` for rollouts."""
         obs = observation.reshape(observation.shape[0], -1).cpu().numpy()
         context = self.advance_context(
             self.initial_context(obs.shape[0]), obs, np.ones(obs.shape[0], dtype=bool), None
         )
+        return self._act_on_context(context, deterministic)
+
+    def _window_mask(self, lengths: np.ndarray) -> np.ndarray:
+        """``(n, K)`` bool, True on the real steps of left-aligned windows holding ``lengths`` ``(n,)`` steps."""
         k = self.context_len
-        mask = np.arange(k)[None, :] >= (k - context.lengths)[:, None]
-        tensors = [th.as_tensor(x, device=self.device) for x in context[:4]]
-        return self.unscale_actions(self.act(*tensors, th.as_tensor(mask, device=self.device), deterministic))
+        return np.arange(k)[None, :] >= (k - np.asarray(lengths))[:, None]
+
+    def _act_on_context(self, context: SeqContext, deterministic: bool) -> th.Tensor:
+        """The newest step's action ``(n_envs, act_dim)`` in ``[-1, 1]`` for ``context``, on this device."""
+        with th.inference_mode():
+            fast = fast_actor(self)  # the same function as `act` with fewer ops (sb3_drdt3/fast_acting.py)
+            if fast is not None:
+                return fast(context, deterministic)
+            device = self.device  # (a property that walks the parameters: read it once)
+            mask = self._window_mask(context.lengths)
+            # Through __call__ (forward calls act), so that `policy.compile()` speeds up acting.
+            return self(*(th.as_tensor(x, device=device) for x in (*context[:4], mask)), deterministic=deterministic)
 
     def forward(self, *args: Any, **kwargs: Any) -> th.Tensor:
         """:meth:`act` (same arguments). :meth:`predict` calls the policy itself, so

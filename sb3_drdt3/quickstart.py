@@ -176,12 +176,11 @@ def run_quickstart(
         losses = _read_losses(log_dir / "progress.csv")
         for step, returns in zip(evaluations["timesteps"], evaluations["results"]):
             curves.append(dict(algo=name, step=int(step), eval_return=float(np.mean(returns)), loss=losses.get(int(step), "")))
-    ref_min, ref_max = buffer.ref_min_score, buffer.ref_max_score
     rows = {
         "behaviour data": {
             "return": behaviour,
             "std": float(np.std(buffer.episode_returns)),
-            "normalized": None if ref_min is None else 100 * (behaviour - ref_min) / (ref_max - ref_min),
+            "normalized": None if buffer.ref_min_score is None else float(buffer.normalized_score(behaviour)),
         },
         **rows,
     }

@@ -16,6 +16,10 @@ observation classes, deques, paths and builtin containers) and refuses every oth
 ``custom_objects``, so SB3 never runs its cloudpickle on them; SB3 already loads the ``.pth``
 members with ``weights_only=True``. ``trusted=True`` skips the allow-list (SB3's full unpickling)
 for a file whose origin the user trusts.
+
+Policy files (``model.policy.save(path)``, SB3's ``torch.save`` of the constructor arguments and the
+``state_dict``) are read by :func:`load_policy_file` with the same allow-list plus torch's tensor
+rebuilds, instead of SB3's ``torch.load(weights_only=False)``.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ __all__ = [
     "SafeUnpickler",
     "UnsafeModelError",
     "atomic_target",
+    "load_policy_file",
     "load_zoo_yaml",
     "model_zip_path",
     "prepare_load",
@@ -211,6 +216,64 @@ def safe_loads(data: bytes, what: str = "pickled data", key: str | None = None) 
     """
     return SafeUnpickler(io.BytesIO(data), what, key).load()
 
+
+
+# Globals a policy file needs beyond a model's data: torch's tensor rebuilds (the storages are
+# resolved by torch.load itself).
+_TORCH_TENSOR_GLOBALS: frozenset[tuple[str, str]] = frozenset(
+    {("torch._utils", "_rebuild_tensor_v2"), ("torch._utils", "_rebuild_parameter")}
+)
+# SB3 saves the policy's lr_schedule as ``getattr(BasePolicy, "_dummy_schedule")``.
+_SB3_POLICY_CLASSES: frozenset[tuple[str, str]] = frozenset(
+    {("stable_baselines3.common.policies", "BasePolicy"), ("stable_baselines3.common.policies", "BaseModel")}
+)
+
+
+def _dummy_schedule_getattr(obj: Any, name: str) -> Any:
+    """``getattr`` restricted to what SB3's policy files use it for: ``<policy class>._dummy_schedule``."""
+    from stable_baselines3.common.policies import BaseModel
+
+    if name != "_dummy_schedule" or not (isinstance(obj, type) and issubclass(obj, BaseModel)):
+        raise UnsafeModelError(
+            f"Refusing to load a policy file: it asks for getattr({obj!r}, {name!r}), which SB3's policy "
+            "files never contain, and it could reach arbitrary code. Load only files written by "
+            "policy.save(), or use SB3's BasePolicy.load for a file whose origin you trust."
+        )
+    return getattr(obj, name)
+
+
+class _PolicyFileUnpickler(SafeUnpickler):
+    """:class:`SafeUnpickler` plus what ``BasePolicy.save`` adds: tensors and the dummy schedule."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        module = {"__builtin__": "builtins"}.get(module, module)  # torch.save writes protocol 2
+        if (module, name) in _TORCH_TENSOR_GLOBALS or (module, name) in _SB3_POLICY_CLASSES:
+            return _resolve(module, name)
+        if (module, name) == ("builtins", "getattr"):
+            return _dummy_schedule_getattr
+        return super().find_class(module, name)
+
+
+def load_policy_file(path: str | os.PathLike | io.BufferedIOBase, map_location: Any = None) -> dict[str, Any]:
+    """The ``{"data": constructor arguments, "state_dict": ...}`` of a file written by ``policy.save``,
+    read with the allow-list of :class:`SafeUnpickler` (plus torch's tensor rebuilds).
+
+    :raises UnsafeModelError: the file asks for a type outside the allow-list (names the type).
+    """
+    import types
+
+    import torch
+
+    what = f"policy file {str(path)!r}" if isinstance(path, (str, os.PathLike)) else "a policy file object"
+
+    class Unpickler(_PolicyFileUnpickler):
+        def __init__(self, file: io.BufferedIOBase, **_: Any) -> None:  # (torch passes encoding=)
+            super().__init__(file, what)
+
+    pickle_module = types.ModuleType("sb3_drdt3_policy_pickle")
+    pickle_module.Unpickler = Unpickler  # type: ignore[attr-defined]
+    pickle_module.load = lambda file, **_: Unpickler(file).load()  # type: ignore[attr-defined]
+    return torch.load(path, map_location=map_location, pickle_module=pickle_module, weights_only=False)
 
 # ---------------------------------------------------------------------------- saving
 def model_zip_path(path: str | os.PathLike) -> pathlib.Path:

@@ -11,6 +11,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
+from sb3_drdt3.data.checks import actions_outside, check_action_space, same_structure
+from sb3_drdt3.data.d4rl import d4rl_normalized_score
 from sb3_drdt3.data.errors import DatasetError
 from sb3_drdt3.data.spaces import flat_dim, flatten_observation, flatten_space
 
@@ -72,38 +74,6 @@ def _check_finite(name: str, array: np.ndarray, episode_starts: np.ndarray) -> N
         f"(episode {episode}, timestep {first - int(episode_starts[episode])}). Clean the data (drop or repair "
         "those steps/episodes) before loading it."
     )
-
-
-def _check_action_space(action_space: Any) -> spaces.Box:
-    if not isinstance(action_space, spaces.Box):
-        raise DatasetError(
-            f"DRDT3 needs a continuous Box action space, got {action_space}. Discrete and other action spaces "
-            "are not supported: use a dataset/environment with continuous actions."
-        )
-    if not np.issubdtype(action_space.dtype, np.floating):
-        raise DatasetError(
-            f"DRDT3 needs a continuous Box action space with a float dtype, got {action_space}. "
-            "Use a dataset/environment with continuous actions."
-        )
-    if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
-        raise DatasetError(
-            f"The action space {action_space} has infinite bounds; DRDT3 needs bounded actions "
-            "(the refiner clamps to them). Use an environment with finite action bounds."
-        )
-    return action_space
-
-
-def _same_structure(a: spaces.Space, b: spaces.Space) -> bool:
-    """True when two observation spaces have the same type, Dict keys and leaf shapes."""
-    if isinstance(a, spaces.Dict) or isinstance(b, spaces.Dict):
-        if not (isinstance(a, spaces.Dict) and isinstance(b, spaces.Dict)):
-            return False
-        if set(a.spaces) != set(b.spaces):
-            return False
-        return all(_same_structure(a.spaces[k], b.spaces[k]) for k in a.spaces)
-    if type(a) is not type(b):
-        return False
-    return tuple(a.shape) == tuple(b.shape)
 
 
 class TrajectoryBuffer:
@@ -232,7 +202,7 @@ class TrajectoryBuffer:
                 actions.max(axis=0).astype(np.float32),
                 dtype=np.float32,
             )
-        action_space = _check_action_space(action_space)
+        action_space = check_action_space(action_space)
         if int(np.prod(action_space.shape)) != actions.shape[1]:
             raise DatasetError(
                 f"actions have {actions.shape[1]} dimensions but the action space {action_space} has "
@@ -251,8 +221,7 @@ class TrajectoryBuffer:
         self.action_low = np.asarray(action_space.low, dtype=np.float32).reshape(-1)
         self.action_high = np.asarray(action_space.high, dtype=np.float32).reshape(-1)
         if not self._action_space_inferred:
-            tol = 1e-5 * np.maximum(1.0, np.abs(self.action_high - self.action_low))
-            outside = (self.actions < self.action_low - tol) | (self.actions > self.action_high + tol)
+            outside = actions_outside(self.actions, self.action_low, self.action_high)
             if outside.any():
                 warnings.warn(
                     f"{int(outside.any(axis=1).sum())} step(s) have actions outside the action space bounds "
@@ -490,9 +459,9 @@ class TrajectoryBuffer:
                 f"DRDT3 needs a continuous Box action space, but the environment has {action_space} "
                 f"(the dataset has {self.action_space}). {fix}"
             )
-        _check_action_space(action_space)
+        check_action_space(action_space)
         flatten_space(observation_space)  # raises DatasetError for unsupported observation spaces
-        if not _same_structure(self.observation_space, observation_space):
+        if not same_structure(self.observation_space, observation_space):
             raise DatasetError(
                 f"{self._describe()} has observation space {self.observation_space} but the environment has "
                 f"{observation_space} (shapes or Dict keys differ). {fix}"
@@ -505,8 +474,7 @@ class TrajectoryBuffer:
         env_low = np.asarray(action_space.low, dtype=np.float32).reshape(-1)
         env_high = np.asarray(action_space.high, dtype=np.float32).reshape(-1)
         if self._action_space_inferred:
-            tol = 1e-5 * np.maximum(1.0, np.abs(env_high - env_low))
-            if np.any(self.action_low < env_low - tol) or np.any(self.action_high > env_high + tol):
+            if actions_outside(np.stack([self.action_low, self.action_high]), env_low, env_high).any():
                 raise DatasetError(
                     f"{self._describe()} has actions in [{self.action_low}, {self.action_high}] (inferred from the "
                     f"data), outside the environment's action space {action_space}. {fix}"
@@ -546,8 +514,7 @@ class TrajectoryBuffer:
                 "ref_min_score= and ref_max_score= (collect_dataset/replay_buffer_to_minari) or pass them to "
                 "load_trajectories."
             )
-        returns = np.asarray(returns, dtype=np.float64)
-        return 100.0 * (returns - self.ref_min_score) / (self.ref_max_score - self.ref_min_score)
+        return d4rl_normalized_score(returns, self.ref_min_score, self.ref_max_score)
 
     def __repr__(self) -> str:
         returns = self.episode_returns

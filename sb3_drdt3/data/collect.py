@@ -41,8 +41,9 @@ from sb3_drdt3.data._minari import (
     split_flat_episodes,
     write_dataset,
 )
-from sb3_drdt3.data.buffer import _check_action_space, _same_structure
-from sb3_drdt3.data.errors import DatasetError, check_step_arrays
+from sb3_drdt3.data.checks import check_action_space, check_step_arrays, same_structure
+from sb3_drdt3.data.d4rl import D4RL_REQUIRED_KEYS
+from sb3_drdt3.data.errors import DatasetError
 from sb3_drdt3.data.spaces import flatten_space
 
 EnvLike = Union[str, gym.Env, EnvSpec]
@@ -128,7 +129,7 @@ def collect_dataset(
     check_ref_scores(ref_min_score, ref_max_score)
     check_new_dataset_id(dataset_id, overwrite)
     gym_env = _make_env(env)
-    action_space = _check_action_space(gym_env.action_space)
+    action_space = check_action_space(gym_env.action_space)
     flatten_space(gym_env.observation_space)
     if gym_env.spec is None:
         warnings.warn(
@@ -240,12 +241,11 @@ def _load_replay_source(replay_buffer: Any) -> dict[str, Any]:
 
 
 def _from_d4rl_dict(data: Mapping[str, Any], where: str | None) -> dict[str, Any]:
-    required = ("observations", "actions", "rewards", "terminals", "timeouts")
-    missing = [k for k in required if k not in data]
+    missing = [k for k in D4RL_REQUIRED_KEYS if k not in data]
     if missing:
         raise DatasetError(
             f"{'The replay data' if where is None else repr(where)} lacks the required key(s) {missing}; present "
-            f"keys: {sorted(data.keys())}. It needs {list(required)} and preferably next_observations."
+            f"keys: {sorted(data.keys())}. It needs {list(D4RL_REQUIRED_KEYS)} and preferably next_observations."
         )
     return {
         "observations": data["observations"],
@@ -356,7 +356,7 @@ def replay_buffer_to_minari(
     check_ref_scores(ref_min_score, ref_max_score)
     check_new_dataset_id(dataset_id, overwrite)
     gym_env = _make_env(env)
-    action_space = _check_action_space(gym_env.action_space)
+    action_space = check_action_space(gym_env.action_space)
     observation_space = gym_env.observation_space
     flatten_space(observation_space)
     data = _load_replay_source(replay_buffer)
@@ -477,7 +477,7 @@ def concatenate_datasets(
     first = loaded[0]
     for d in loaded[1:]:
         if not (
-            _same_structure(first.observation_space, d.observation_space)
+            same_structure(first.observation_space, d.observation_space)
             and first.action_space == d.action_space
         ):
             raise DatasetError(

@@ -30,12 +30,12 @@ from sb3_drdt3.data._minari import (
     open_minari,
     split_flat_episodes,
 )
-from sb3_drdt3.data.buffer import TrajectoryBuffer, _check_action_space
-from sb3_drdt3.data.errors import DatasetError, check_step_arrays
-from sb3_drdt3.data.spaces import _leaves, flat_dim, flatten_observation, flatten_space
+from sb3_drdt3.data.buffer import TrajectoryBuffer
+from sb3_drdt3.data.checks import check_action_space, check_step_arrays
+from sb3_drdt3.data.d4rl import D4RL_REQUIRED_KEYS
+from sb3_drdt3.data.errors import DatasetError
+from sb3_drdt3.data.spaces import flat_dim, flatten_observation, flatten_space, observation_leaves
 
-#: Keys a D4RL-style dict or file must hold.
-D4RL_REQUIRED_KEYS: tuple[str, ...] = ("observations", "actions", "rewards", "terminals", "timeouts")
 #: File suffixes read as D4RL-style files.
 FILE_SUFFIXES: tuple[str, ...] = (".hdf5", ".h5", ".npz")
 
@@ -89,7 +89,7 @@ def load_trajectories(
     env_obs_space = env_act_space = env_spec = None
     if env is not None:
         env_obs_space, env_act_space, env_spec = _env_spaces(env)
-        _check_action_space(env_act_space)
+        check_action_space(env_act_space)
         flatten_space(env_obs_space)
     kwargs: dict[str, Any] = {"seed": seed}
 
@@ -135,7 +135,7 @@ def load_trajectories(
 # ---------------------------------------------------------------------------- Minari
 def _from_minari(dataset: minari.MinariDataset, *, seed: int | None) -> TrajectoryBuffer:
     observation_space = dataset.observation_space
-    action_space = _check_action_space(dataset.action_space)
+    action_space = check_action_space(dataset.action_space)
     flatten_space(observation_space)  # unsupported observation spaces fail before reading anything
     metadata = dataset.storage.metadata
     env_spec, eval_env_spec = env_specs(dataset)
@@ -202,7 +202,7 @@ def _read_minari_hdf5(
 def _read_minari_hdf5_file(
     dataset: minari.MinariDataset, file_path: pathlib.Path, observation_space: spaces.Space, action_space: spaces.Box
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    leaves = _leaves(observation_space)
+    leaves = observation_leaves(observation_space)
     widths = [int(np.prod(box.shape)) for _, box in leaves]
     offsets = np.concatenate([[0], np.cumsum(widths)])
     obs_dim = flat_dim(observation_space)

@@ -57,12 +57,15 @@ def _check_leaf(space: spaces.Space, name: str) -> spaces.Box:
     return space
 
 
-def _leaves(space: spaces.Space, prefix: str = "") -> list[tuple[tuple[str, ...], spaces.Box]]:
-    """List ``(key_path, box)`` leaves of ``space`` in flattening order."""
+def observation_leaves(space: spaces.Space, prefix: str = "") -> list[tuple[tuple[str, ...], spaces.Box]]:
+    """The ``(key_path, box)`` leaves of ``space`` in flattening order (``((), space)`` for a Box).
+
+    :raises DatasetError: for a leaf that is not a float Box, or an empty Dict.
+    """
     if isinstance(space, spaces.Dict):
         out: list[tuple[tuple[str, ...], spaces.Box]] = []
         for key in dict_key_order(space.spaces.keys()):
-            for path, box in _leaves(space.spaces[key], f"{prefix}[{key!r}]"):
+            for path, box in observation_leaves(space.spaces[key], f"{prefix}[{key!r}]"):
                 out.append(((key, *path), box))
         if not out:
             raise DatasetError(f"Observation space{prefix} is an empty Dict: there is nothing to learn from.")
@@ -72,7 +75,7 @@ def _leaves(space: spaces.Space, prefix: str = "") -> list[tuple[tuple[str, ...]
 
 def flat_dim(space: spaces.Space) -> int:
     """Size of the flat vector :func:`flatten_observation` produces for ``space``."""
-    return int(sum(int(np.prod(box.shape)) for _, box in _leaves(space)))
+    return int(sum(int(np.prod(box.shape)) for _, box in observation_leaves(space)))
 
 
 def flatten_space(space: spaces.Space) -> spaces.Box:
@@ -82,7 +85,7 @@ def flatten_space(space: spaces.Space) -> spaces.Box:
     :return: ``Box(low, high, (obs_dim,), float32)``; bounds concatenated in ``DICT_KEY_ORDER``
     :raises DatasetError: for any non-Box leaf (Discrete, MultiDiscrete, Tuple, images, integer Boxes...)
     """
-    leaves = _leaves(space)
+    leaves = observation_leaves(space)
     low = np.concatenate([np.asarray(box.low, dtype=np.float64).reshape(-1) for _, box in leaves])
     high = np.concatenate([np.asarray(box.high, dtype=np.float64).reshape(-1) for _, box in leaves])
     return spaces.Box(low=low.astype(np.float32), high=high.astype(np.float32), dtype=np.float32)
@@ -111,7 +114,7 @@ def flatten_observation(obs: Any, space: spaces.Space) -> np.ndarray:
     :return: float32 array of shape ``(obs_dim,)`` for a single observation, ``(n, obs_dim)`` for a batch
     :raises DatasetError: unsupported space, missing/extra keys or shapes that do not match the space
     """
-    leaves = _leaves(space)
+    leaves = observation_leaves(space)
     parts: list[np.ndarray] = []
     batched_flags: list[bool] = []
     for path, box in leaves:

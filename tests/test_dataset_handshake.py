@@ -1,0 +1,142 @@
+"""DRDT3.setup_dataset (load, check, initialise once), the target return kept in the policy's buffer,
+``refiner_type`` (and the old ``refiner`` name), and zips saved before these names still loading."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from toys import TINY, ToyEnv, toy_episodes
+
+from sb3_drdt3 import DRDT3, DT3
+from sb3_drdt3.data import DatasetError, TrajectoryBuffer
+
+
+def make(cls=DRDT3, **kwargs) -> DRDT3:
+    kwargs = {"dataset": toy_episodes(), "batch_size": 8, "context_len": 3, "warmup_steps": 1, "seed": 0,
+              "return_scale": 10.0, "policy_kwargs": dict(TINY), **kwargs}
+    return cls("MlpSeqPolicy", ToyEnv(), **kwargs)
+
+
+def params(model: DRDT3) -> th.Tensor:
+    return th.cat([p.detach().flatten() for p in model.policy.parameters()])
+
+
+def test_setup_dataset_runs_once_and_learn_uses_it(monkeypatch):
+    model = make()
+    calls = []
+    original = DRDT3._init_from_buffer
+    monkeypatch.setattr(DRDT3, "_init_from_buffer", lambda self, buf: (calls.append(buf), original(self, buf)))
+    buffer = model.setup_dataset()
+    assert isinstance(buffer, TrajectoryBuffer) and model.setup_dataset() is buffer
+    model.learn(2, log_interval=None)
+    model.learn(2, log_interval=None, reset_num_timesteps=False)
+    assert len(calls) == 1
+    # the paper's rule, computed here: eta (1.0) x the best episode return
+    best = max(float(np.sum(ep["rewards"])) for ep in toy_episodes())
+    assert model.target_return == pytest.approx(best, rel=1e-6)
+    np.testing.assert_allclose(model.policy.obs_mean.numpy(), buffer.obs_mean)
+
+
+def test_lazily_loaded_data_sizes_the_timestep_table_like_data_given_up_front():
+    lazy = make()  # built before the data is seen: the table is guessed (ToyEnv has no time limit: 1000)
+    assert lazy.policy.max_timestep == 1000
+    lazy.setup_dataset()
+    given = make(policy_kwargs={**TINY, "max_timestep": 8})
+    assert lazy.policy.max_timestep == 8 == given.policy.max_timestep
+    assert th.equal(params(lazy), params(given))  # the same network as one built with the size known
+    kept = make(policy_kwargs={**TINY, "max_timestep": 50})  # a size chosen by the user stays
+    kept.setup_dataset()
+    assert kept.policy.max_timestep == 50
+
+
+def test_setup_dataset_with_a_new_source_checks_it():
+    model = make()
+    model.setup_dataset()
+    other = toy_episodes(seed=1)
+    assert model.setup_dataset(other).n_episodes == len(other) and model.dataset is other
+    wrong = [dict(ep, actions=ep["actions"][:, :1]) for ep in toy_episodes()]
+    with pytest.raises(DatasetError, match="action space"):
+        model.setup_dataset(wrong)
+    with pytest.raises(DatasetError, match="none was given"):
+        DRDT3("MlpSeqPolicy", ToyEnv(), policy_kwargs=dict(TINY)).setup_dataset()
+
+
+def test_target_return_lives_in_the_policy_buffer():
+    model = make()
+    assert model.target_return is None  # not chosen, no dataset yet
+    model.set_target_return(-3.5)
+    assert model.target_return == -3.5 and float(model.policy.target_return) == -3.5
+    model.setup_dataset()
+    assert model.target_return == -3.5  # a chosen target is not replaced by the rule
+    model.target_return = 7.0
+    assert float(model.policy.target_return) == 7.0
+    model.target_return = None  # back to the rule, at once since the data is set up
+    best = max(float(np.sum(ep["rewards"])) for ep in toy_episodes())
+    assert model.target_return == pytest.approx(best, rel=1e-6)
+    assert make(target_return=12.0).target_return == 12.0
+
+
+def test_target_return_survives_save_and_load(tmp_path: Path):
+    model = make(target_return=4.25)
+    model.learn(2, log_interval=None)
+    model.save(tmp_path / "m.zip")
+    data = json.loads(zipfile.ZipFile(tmp_path / "m.zip").read("data"))
+    assert "target_return" not in data  # one home: the policy's weights
+    loaded = DRDT3.load(tmp_path / "m.zip", env=ToyEnv())
+    assert loaded.target_return == 4.25
+    assert DRDT3.load(tmp_path / "m.zip", env=ToyEnv(), target_return=-1.0).target_return == -1.0
+    untrained = make()
+    untrained.save(tmp_path / "u.zip")
+    again = DRDT3.load(tmp_path / "u.zip", env=ToyEnv(), dataset=toy_episodes())
+    assert again.target_return is None
+    again.setup_dataset()
+    assert again.target_return == pytest.approx(max(float(np.sum(ep["rewards"])) for ep in toy_episodes()), rel=1e-6)
+
+
+def _as_old_zip(path: Path, out: Path, target_return: float | None) -> None:
+    """Rewrite a zip's data as models saved before setup_dataset / refiner_type wrote it."""
+    with zipfile.ZipFile(path) as src:
+        members = {name: src.read(name) for name in src.namelist()}
+    data = json.loads(members["data"])
+    data["refiner"] = data.pop("refiner_type")
+    data.pop("_target_return_rule")
+    data["target_return"] = target_return
+    members["data"] = json.dumps(data).encode()
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as dst:
+        for name, content in members.items():
+            dst.writestr(name, content)
+    out.write_bytes(buf.getvalue())
+
+
+def test_zips_saved_before_the_renames_still_load(tmp_path: Path):
+    model = make(DT3, target_return=2.5)
+    model.learn(2, log_interval=None)
+    model.save(tmp_path / "new.zip")
+    _as_old_zip(tmp_path / "new.zip", tmp_path / "old.zip", 2.5)
+    old = DT3.load(tmp_path / "old.zip", env=ToyEnv())
+    assert old.refiner_type is None and old.policy.refiner is None and old.target_return == 2.5
+    assert "refiner" not in old.__dict__ and "target_return" not in old.__dict__
+    obs = ToyEnv().reset(seed=0)[0]
+    np.testing.assert_array_equal(old.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    old.save(tmp_path / "resaved.zip")
+    assert "refiner" not in json.loads(zipfile.ZipFile(tmp_path / "resaved.zip").read("data"))
+    _as_old_zip(tmp_path / "new.zip", tmp_path / "old_none.zip", None)
+    assert DT3.load(tmp_path / "old_none.zip", env=ToyEnv()).target_return is None
+
+
+def test_refiner_type_and_its_old_name():
+    assert make(refiner_type=None).policy.refiner is None
+    model = make(refiner=None)  # the old argument name (rl-zoo YAML key)
+    assert model.refiner_type is None and model.policy.refiner is None
+    with pytest.deprecated_call():
+        assert model.refiner is None
+    assert make().refiner_type == "diffusion" and make().policy.refiner is not None
+    with pytest.raises(ValueError, match="refiner_type must be 'diffusion' or None"):
+        make(refiner_type="gaussian")

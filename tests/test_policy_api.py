@@ -1,0 +1,92 @@
+"""SeqPolicy's own API: the safe policy-file load, SB3's ``_predict`` contract and the window mask."""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_drdt3.policies import SeqPolicy
+from sb3_drdt3.serialization import UnsafeModelError
+
+
+def make_policy(seed: int = 0) -> SeqPolicy:
+    th.manual_seed(seed)
+    env = gym.make("Pendulum-v1")  # 3-D observation, action in [-2, 2]
+    policy = SeqPolicy(env.observation_space, env.action_space, lambda _: 1e-3, context_len=3, embed_dim=16,
+                       max_timestep=20, n_diffusion_steps=2)
+    policy.set_statistics(np.array([0.5, -0.5, 1.0]), np.array([2.0, 1.0, 3.0]))
+    policy.set_target_return(-50.0)
+    return policy
+
+
+def test_policy_file_round_trip(tmp_path: Path) -> None:
+    policy = make_policy()
+    policy.save(tmp_path / "policy.pth")
+    loaded = SeqPolicy.load(tmp_path / "policy.pth", device="cpu")
+    assert type(loaded) is SeqPolicy and loaded.context_len == 3 and loaded.max_timestep == 20
+    for key, value in policy.state_dict().items():
+        assert th.equal(loaded.state_dict()[key], value), key
+    obs = np.array([[0.1, 0.2, 0.3], [1.0, -1.0, 0.5]], dtype=np.float32)
+    expected, _ = policy.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], expected)
+
+
+class _RunsCode:
+    """An object whose unpickling would run a shell command."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_policy_file_asking_for_code_is_refused(tmp_path: Path) -> None:
+    policy = make_policy()
+    marker = tmp_path / "ran"
+    crafted = tmp_path / "crafted.pth"
+    data = policy._get_constructor_parameters()
+    data["refiner_kwargs"] = {"hidden_dim": _RunsCode(marker)}
+    th.save({"state_dict": policy.state_dict(), "data": data}, crafted)
+    # the file is a valid torch file: SB3's own (unsafe) load would run the command
+    with pytest.raises(UnsafeModelError, match="(posix|os)[.]system"):
+        SeqPolicy.load(crafted, device="cpu")
+    assert not marker.exists()
+
+
+def test_policy_file_getattr_is_limited_to_the_dummy_schedule(tmp_path: Path) -> None:
+    policy = make_policy()
+    crafted = tmp_path / "crafted.pth"
+    data = policy._get_constructor_parameters()
+
+    class Sneaky:
+        def __reduce__(self):
+            return (getattr, (SeqPolicy, "__init__"))
+
+    data["refiner_kwargs"] = {"x": Sneaky()}
+    th.save({"state_dict": policy.state_dict(), "data": data}, crafted, pickle_protocol=pickle.DEFAULT_PROTOCOL)
+    with pytest.raises(UnsafeModelError, match="getattr"):
+        SeqPolicy.load(crafted, device="cpu")
+
+
+def test_sb3_predict_hook_returns_scaled_actions_that_sb3_unscales() -> None:
+    policy = make_policy()
+    obs = np.array([[0.1, 0.2, 0.3], [1.0, -1.0, 0.5]], dtype=np.float32)
+    scaled = policy._predict(th.as_tensor(obs), deterministic=True).cpu().numpy()
+    assert scaled.shape == (2, 1) and np.all(np.abs(scaled) <= 1.0)
+    # The bounds are [-2, 2]: SB3's unscale_action is 2 * scaled; predict's first step is the same action.
+    actions, _ = policy.predict(obs, deterministic=True)
+    np.testing.assert_allclose(actions, 2.0 * scaled, rtol=1e-6)
+    np.testing.assert_allclose(policy.unscale_action(scaled), 2.0 * scaled, rtol=1e-6)
+
+
+def test_window_mask_marks_the_last_lengths_slots() -> None:
+    policy = make_policy()  # K = 3
+    expected = np.array([[False, False, False], [False, False, True], [False, True, True], [True, True, True]])
+    np.testing.assert_array_equal(policy._window_mask(np.array([0, 1, 2, 3])), expected)
