@@ -41,7 +41,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 import time
 import traceback
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -55,9 +54,19 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT))
 
-from scores import DATASETS, PEER_PYTHON, _commit, load_runs, make_eval_env, normalise, save_runs  # noqa: E402
+from common import (  # noqa: E402
+    DATASETS,
+    NORMALIZATION,
+    RESULTS,
+    commit_id,
+    load_runs,
+    make_eval_env,
+    normalise,
+    save_runs,
+    window_diagnostics,
+)
+from d3rlpy_peer import run_d3rlpy  # noqa: E402
 
-RESULTS = ROOT / "results"
 RUNS = ROOT / "runs" / "study"
 ETA_GRID = (0.5, 0.75, 1.0, 1.25, 1.5)
 ETA = 1.0  # the target-return rule of every curve: ETA x the best dataset return
@@ -117,24 +126,6 @@ def _write_json(path: Path, obj) -> None:
 
 
 # ---------------------------------------------------------------------------------------- ours
-def _window_diagnostics(model, n: int = 4096) -> dict:
-    """Action MSE (in [-1, 1] units) of the coarse and the refined actions on fixed dataset windows."""
-    import torch as th
-
-    buf = model.setup_dataset() if hasattr(model, "setup_dataset") else model._get_buffer()
-    batch = buf.sample(n, model.context_len, rng=np.random.default_rng(12345))
-    policy = model.policy
-    policy.set_training_mode(False)
-    with th.inference_mode():
-        states, actions, rtg, ts, mask = policy.batch_to_tensors(batch)
-        coarse = policy.coarse_actions(states, actions, rtg, ts, mask)[:, -1]
-        out = {"coarse_mse": float((coarse - actions[:, -1]).square().mean())}
-        if policy.refiner is not None:
-            refined = policy.act(states, actions, rtg, ts, mask, deterministic=True)
-            out["refined_mse"] = float((refined - actions[:, -1]).square().mean())
-    return out
-
-
 def _evaluate(model, spec: dict, target: float, deterministic: bool = True) -> list[float]:
     from sb3_drdt3.evaluation import evaluate
 
@@ -187,7 +178,7 @@ def run_ours(spec: dict) -> dict:
             e0 = time.perf_counter()
             returns = _evaluate(self.model, spec, spec["target_return"])
             point = {"step": step, "returns": returns, "normalized_mean": float(normalise(returns).mean()),
-                     **_window_diagnostics(self.model)}
+                     **window_diagnostics(self.model)}
             progress["curve"].append(point)
             progress["eval_s"] += time.perf_counter() - e0
             self.model.save(ckpt)
@@ -227,32 +218,12 @@ def run_bc(spec: dict) -> dict:
 
 
 def run_peer(spec: dict) -> dict:
-    sys.path.insert(0, str(ROOT / "peers"))
-    from export import export
-
-    if not PEER_PYTHON.exists():
-        raise RuntimeError(f"{PEER_PYTHON} missing: see benchmarks/README.md to create d3rlpy's venv")
-    npz = export(DATASETS[spec["dataset"]])
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "out.json"
-        cmd = [
-            str(PEER_PYTHON), str(ROOT / "peers" / "d3rlpy_dt.py"), "--mode", "score",
-            "--algo", spec["algo"].removeprefix("d3rlpy_"), "--npz", str(npz), "--out", str(out),
-            "--steps", str(spec["steps"]), "--batch-size", str(spec["batch_size"]), "--seed", str(spec["seed"]),
-            "--eval-episodes", str(spec["eval_episodes"]), "--eval-seed", str(spec["eval_seed"]),
-            "--eval-every", str(spec["eval_every"]), "--target-return", str(spec["target_return"]),
-            "--context-len", str(spec["context_len"]), "--learning-rate", str(spec["learning_rate"]),
-            "--warmup-steps", str(spec["warmup_steps"]), "--threads", str(spec["threads"]),
-        ]
-        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
-        if proc.returncode != 0:
-            raise RuntimeError(f"d3rlpy peer failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-        return json.loads(out.read_text())
+    return run_d3rlpy(spec, eval_every=spec["eval_every"])
 
 
 def run_one(spec: dict) -> dict:
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    commit = _commit()
+    commit = commit_id()
     load_before = os.getloadavg()
     t0 = time.perf_counter()
     try:
@@ -286,7 +257,7 @@ def run_one(spec: dict) -> dict:
         "normalized_std": float(last.std()),
         "best_normalized_mean": best["normalized_mean"],  # the BEST checkpoint's score (of the curve)
         "best_step": best["step"],
-        "normalization": "D4RL constants for hopper",
+        "normalization": NORMALIZATION,
         **body,
     }
 

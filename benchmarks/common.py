@@ -1,0 +1,98 @@
+"""What the score benchmarks (``scores.py``, ``study.py``) share: the datasets, the evaluation env, the
+D4RL normalisation, the sb3_drdt3 window diagnostics, the JSON result store and the commit id."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from sb3_drdt3.evaluation import D4RL_REF_SCORES, d4rl_normalized_score
+
+ROOT = Path(__file__).resolve().parent
+RESULTS = ROOT / "results"
+PEER_PYTHON = ROOT / "peers" / ".venv-d3rlpy" / "bin" / "python"
+DATASETS = {
+    "hopper-medium": "d4rl-local/hopper/medium-v0",
+    "hopper-medium-replay": "d4rl-local/hopper/medium-replay-v0",
+    "hopper-medium-expert": "d4rl-local/hopper/medium-expert-v0",
+    "hopper-expert": "d4rl-local/hopper/expert-v0",
+}
+ENV_ID = "Hopper-v5"
+# D4RL's hopper constants; the local datasets store the same ref_min/ref_max scores.
+HOPPER_REF = D4RL_REF_SCORES["hopper"]
+NORMALIZATION = "D4RL constants for hopper"
+
+
+def normalise(returns) -> np.ndarray:
+    """D4RL-normalised Hopper scores (float64, the shape of ``returns``)."""
+    return d4rl_normalized_score(returns, *HOPPER_REF)
+
+
+def make_eval_env(n_envs: int, seed: int):
+    """``n_envs`` Hopper-v5 envs; env ``i`` resets with ``seed + i`` (episode i of every algorithm starts the same)."""
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    venv = DummyVecEnv([lambda: gym.make(ENV_ID) for _ in range(n_envs)])
+    venv.seed(seed)
+    return venv
+
+
+def window_diagnostics(model, n: int = 4096) -> dict:
+    """Action errors (MSE in [-1, 1] units) of the coarse and refined actions on fixed dataset windows.
+
+    ``coarse_mse`` always; with a refiner also ``refined_mse`` (deterministic sampler),
+    ``refined_stochastic_mse``, ``refined_minus_coarse_abs`` and ``refined_vs_coarse_slope`` (per action
+    dimension, the least-squares slope of refined on coarse: 1 follows it, 0 ignores it).
+    """
+    import torch as th
+
+    batch = model.setup_dataset().sample(n, model.context_len, rng=np.random.default_rng(12345))
+    policy = model.policy
+    policy.set_training_mode(False)
+    with th.inference_mode():
+        states, actions, rtg, ts, mask = policy.batch_to_tensors(batch)
+        coarse = policy.coarse_actions(states, actions, rtg, ts, mask)[:, -1]
+        target = actions[:, -1]
+        out = {"coarse_mse": float((coarse - target).square().mean())}
+        if policy.refiner is not None:
+            refined = policy.act(states, actions, rtg, ts, mask, deterministic=True)
+            stoch = policy.act(states, actions, rtg, ts, mask, deterministic=False)
+            coarse_np, refined_np = coarse.cpu().numpy(), refined.cpu().numpy()
+            out.update(
+                refined_mse=float((refined - target).square().mean()),
+                refined_stochastic_mse=float((stoch - target).square().mean()),
+                refined_minus_coarse_abs=float((refined - coarse).abs().mean()),
+                refined_vs_coarse_slope=[
+                    float(np.polyfit(coarse_np[:, j], refined_np[:, j], 1)[0]) for j in range(coarse_np.shape[1])
+                ],
+            )
+    return out
+
+
+# ---------------------------------------------------------------------------------------- result store
+def load_runs(path: Path) -> list[dict]:
+    """The runs of a JSON store (``{"runs": [...]}``); none when the file does not exist."""
+    return json.loads(path.read_text())["runs"] if path.exists() else []
+
+
+def save_runs(path: Path, runs: list[dict]) -> None:
+    """Write the store atomically (a temporary file moved over ``path``)."""
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps({"runs": runs}, indent=1))
+    tmp.replace(path)
+
+
+def commit_id() -> str:
+    """The sb3_drdt3 commit the run used ("+dirty" when the working tree had changes)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=ROOT, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "../sb3_drdt3"], capture_output=True,
+                               text=True, cwd=ROOT).stdout.strip()
+        return head + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
