@@ -374,11 +374,8 @@ class SeqPolicy(BasePolicy):
             rewards = np.zeros(len(fresh))
         last_rtg = context.returns_to_go[:, -1].astype(np.float64)
         rewards, next_rtg = _checked_rewards(rewards, fresh, last_rtg)
-        # Shift every window left by one and write the new step into the last slot.
-        states = np.roll(context.states, -1, axis=1)
-        actions = np.roll(context.actions, -1, axis=1)
-        rtg = np.roll(context.returns_to_go, -1, axis=1)
-        timesteps = np.roll(context.timesteps, -1, axis=1)
+        # Shift every window left by one and write the new step into the last slot (all four are set below).
+        states, actions, rtg, timesteps = (_shifted_left(x) for x in context[:4])
         lengths = np.minimum(context.lengths + 1, self.context_len)
 
         target = float(self.target_return.item())
@@ -493,6 +490,14 @@ class SeqPolicy(BasePolicy):
 # ---------------------------------------------------------------------- input checks of predict
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 _CONTEXT_FIELDS = ("states", "actions", "returns_to_go", "timesteps", "lengths")
+
+
+def _shifted_left(window: np.ndarray) -> np.ndarray:
+    """A new array with ``window``'s steps ``(n_envs, K, ...)`` moved one slot left; the last slot is
+    left unset (``np.roll`` without its copies)."""
+    out = np.empty_like(window)
+    out[:, :-1] = window[:, 1:]
+    return out
 
 
 def _real_array(value: Any, what: str) -> np.ndarray:

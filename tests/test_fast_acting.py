@@ -1,0 +1,167 @@
+"""The eager acting fast path (sb3_drdt3/fast_acting.py) computes what ``SeqPolicy.act`` computes.
+
+References: ``policy.act`` (the module path) in float32, and the same module path in float64 to
+tell float32 rounding apart from a wrong formula: the fast path must be as close to the float64
+result as the module path itself is (it reorders some sums, so bit equality is not expected).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+import sb3_drdt3.policies as policies_module
+from sb3_drdt3.fast_acting import fast_actor
+from sb3_drdt3.policies import SeqPolicy
+
+OBS, ACT = spaces.Box(-np.inf, np.inf, (11,), np.float64), spaces.Box(-1.0, 2.0, (3,), np.float32)
+
+CONFIGS = {
+    "DRDT3": {},
+    "DT3": {"refiner_type": None},
+    "DT": {"refiner_type": None, "sequence_model": "gpt"},
+    "DT+refiner": {"sequence_model": "gpt"},
+    "coarse_state": {"refiner_condition": "coarse_state"},
+    "coarse_hidden": {"refiner_condition": "coarse_hidden"},
+    "2 heads, 2 layers": {"n_heads": 2, "n_layers": 2},
+    "wx inner": {"ttt_inner": "wx"},
+    "plain MLP, 2 refiner blocks": {"refiner_kwargs": {"mlp": "plain", "n_blocks": 2}},
+    "no clipping": {"refiner_kwargs": {"clip_denoised": False}},
+}
+
+
+def make_policy(seed: int = 0, **kwargs) -> SeqPolicy:
+    """A small policy with every parameter moved off its init (the refiner's zero-init layers included)."""
+    th.manual_seed(seed)
+    policy = SeqPolicy(OBS, ACT, lambda _: 1e-3, embed_dim=32, **kwargs)
+    with th.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * th.randn_like(p))
+    rng = np.random.default_rng(seed)
+    policy.set_statistics(rng.normal(size=11).astype(np.float32), rng.uniform(0.5, 2.0, 11).astype(np.float32))
+    policy.set_target_return(3.0)
+    return policy.eval()
+
+
+def random_context(policy: SeqPolicy, n_envs: int, seed: int = 1):
+    """A context with left padding of every length (row 0 full), big timesteps (clamped) and padding garbage."""
+    rng = np.random.default_rng(seed)
+    k = policy.context_len
+    lengths = rng.integers(1, k + 1, n_envs)
+    lengths[0] = k
+    return policies_module.SeqContext(
+        states=rng.normal(0, 2, (n_envs, k, policy.obs_dim)).astype(np.float32),
+        actions=rng.uniform(-1, 1, (n_envs, k, policy.act_dim)).astype(np.float32),
+        returns_to_go=rng.normal(0, 1000, (n_envs, k)).astype(np.float32),
+        timesteps=rng.integers(0, 1200, (n_envs, k)),
+        lengths=lengths,
+    )
+
+
+def module_act(policy: SeqPolicy, context, deterministic: bool, seed: int, dtype=th.float32) -> th.Tensor:
+    """``policy.act`` on ``context`` (inputs cast to ``dtype``), the noise drawn after ``manual_seed(seed)``."""
+    k = policy.context_len
+    mask = th.as_tensor(np.arange(k)[None, :] >= (k - context.lengths)[:, None])
+    floats = [th.as_tensor(x).to(dtype) for x in context[:3]]
+    th.manual_seed(seed)
+    with th.inference_mode():
+        return policy.act(*floats, th.as_tensor(context.timesteps), mask, deterministic=deterministic).double()
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_fast_path_matches_act(name):
+    policy = make_policy(**CONFIGS[name])
+    policy64 = copy.deepcopy(policy).double()
+    for n_envs in (1, 16):
+        context = random_context(policy, n_envs)
+        for deterministic in (True, False):
+            th.manual_seed(7)
+            with th.inference_mode():
+                actor = fast_actor(policy)
+                assert actor is not None
+                fast = actor(context, deterministic).double()
+            ref = module_act(policy, context, deterministic, seed=7)
+            # (the stochastic float64 chain draws its noise in float64: compare it deterministic only)
+            assert fast.shape == (n_envs, policy.act_dim)
+            np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-5)
+            if deterministic:
+                exact = module_act(policy64, context, True, seed=7, dtype=th.float64)
+                own_error = float((ref - exact).abs().max())
+                assert float((fast - exact).abs().max()) <= 2 * own_error + 1e-6, (name, n_envs)
+
+
+def test_stochastic_draws_follow_the_seed():
+    """Same seed, same noise: the fast sampler draws ``randn((N, B, A))`` once, as ``refiner.sample``."""
+    policy = make_policy()
+    context = random_context(policy, 4)
+    with th.inference_mode():
+        draws = []
+        for _ in range(2):
+            th.manual_seed(3)
+            draws.append(fast_actor(policy)(context, False))
+        th.manual_seed(4)
+        other = fast_actor(policy)(context, False)
+    th.testing.assert_close(draws[0], draws[1], rtol=0, atol=0)
+    assert not th.equal(draws[0], other)
+
+
+def test_predict_rollout_matches_module_path(monkeypatch):
+    """A rolling 16-env rollout with episode starts and rewards: at every step, predict gives the same
+    actions and context as with the fast path switched off, from the same state."""
+    policy = make_policy()
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(12, 16, 11)).astype(np.float32)
+    rewards = rng.normal(size=(12, 16)).astype(np.float32)
+    starts = rng.random((12, 16)) < 0.1
+    starts[0] = True
+    fast_actor_on = policies_module.fast_actor
+    state = None
+    for t in range(len(obs)):
+        monkeypatch.setattr(policies_module, "fast_actor", lambda policy: None)
+        ref_actions, ref_state = policy.predict(obs[t], state, starts[t], deterministic=True, rewards=rewards[t])
+        monkeypatch.setattr(policies_module, "fast_actor", fast_actor_on)
+        actions, state = policy.predict(obs[t], state, starts[t], deterministic=True, rewards=rewards[t])
+        # (float32 rounding of this strongly perturbed policy reaches ~1e-5; the float64 comparison of
+        # test_fast_path_matches_act is the exact check)
+        np.testing.assert_allclose(actions, ref_actions, rtol=0, atol=5e-5)
+        for fast, ref in zip(state, ref_state):
+            np.testing.assert_allclose(fast, ref, rtol=0, atol=5e-5)
+
+
+def test_prepared_weights_follow_updates():
+    """In-place parameter updates (an optimizer step) and new statistics are picked up."""
+    policy = make_policy()
+    context = random_context(policy, 3)
+    with th.inference_mode():
+        before = fast_actor(policy)(context, True)
+    with th.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * th.randn_like(p))
+    policy.set_statistics(np.zeros(11, np.float32), np.ones(11, np.float32))
+    with th.inference_mode():
+        after = fast_actor(policy)(context, True).double()
+    assert not th.allclose(before.double(), after)
+    np.testing.assert_allclose(after, module_act(policy, context, True, seed=0), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"sequence_model": "attention_mamba"}, {"ttt_mini_batch_size": 4},
+     {"refiner_kwargs": {"conditioning": "in_context"}}],
+)
+def test_other_architectures_use_the_module_path(kwargs):
+    assert fast_actor(make_policy(**kwargs)) is None
+
+
+def test_training_mode_and_compiled_policy_use_the_module_path():
+    policy = make_policy()
+    assert fast_actor(policy) is not None
+    policy.train()
+    assert fast_actor(policy) is None
+    policy.eval()
+    policy.compile()  # (lazy: nothing is compiled until the policy is called)
+    assert fast_actor(policy) is None
