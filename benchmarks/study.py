@@ -98,13 +98,15 @@ GRIDS: dict[str, dict] = {
     "heads": dict(steps=5000, eval_every=2500, runs=[
         (algo, _HM, seed) for seed in (0, 1) for algo in ("dt3_h1", "dt3_h2", "dt3_h4", "dt3_h8")]),
     "main": dict(steps=20_000, eval_every=2000, runs=[
-        # priority order: seed 0 of the three models first, then the cheap baselines, then seeds 1-2
-        *[(a, _HM, 0) for a in ("dt", "drdt3", "dt3", "bc", "d3rlpy_iql")],
+        # priority order: seed 0 on hopper-medium (the models, the options that may explain the gap, the
+        # cheap baselines), then the other datasets' seed 0, then seeds 1-2, then d3rlpy's DT
+        *[(a, _HM, 0) for a in ("dt", "drdt3", "dt3", "drdt3_stopgrad", "drdt3_state", "bc", "d3rlpy_iql")],
         *[(a, _HMR, 0) for a in ("dt", "drdt3", "dt3", "bc", "d3rlpy_iql")],
         *[(a, _HME, 0) for a in ("dt", "drdt3", "dt3", "bc", "d3rlpy_iql")],
         *[(a, ds, s) for s in (1, 2) for ds in (_HM, _HMR) for a in ("dt", "drdt3", "dt3")],
         *[(a, ds, 0) for ds in (_HM, _HMR, _HME) for a in ("d3rlpy_dt",)],
-        *[(a, _HM, s) for s in (0, 1, 2) for a in ("drdt3_stopgrad", "drdt3_state")],
+        *[(a, _HM, s) for s in (1, 2) for a in ("drdt3_stopgrad", "drdt3_state")],
+        *[(a, _HM, 0) for a in ("drdt3_hidden", "drdt3_fp32")],
     ]),
 }
 

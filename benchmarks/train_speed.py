@@ -102,6 +102,8 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=10)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument("--compile-models", nargs="+", default=list(MODELS), choices=MODELS,
+                        help="models whose compiled configurations are timed (compiling takes minutes each)")
     parser.add_argument("--out", type=Path, default=RESULTS / "train_speed.json")
     parser.add_argument("--markdown-only", action="store_true")
     args = parser.parse_args()
@@ -115,7 +117,8 @@ def main() -> None:
 
     th.set_num_threads(1)
     buffer = load_trajectories(DATASET, seed=0)
-    configs = [("fp32", False), ("bf16", False)] + ([] if args.no_compile else [("fp32", True), ("bf16", True)])
+    eager = [("fp32", False), ("bf16", False)]
+    compiled = [] if args.no_compile else [("fp32", True), ("bf16", True)]
     result = {"dataset": DATASET, "torch": th.__version__, "python": platform.python_version(),
               "loadavg_start": os.getloadavg(), "iters": args.iters, "rounds": args.rounds,
               "matmul_gflops": {"fp32": matmul_rate(th.float32) / 1e9, "bf16": matmul_rate(th.bfloat16) / 1e9},
@@ -123,7 +126,7 @@ def main() -> None:
     models, compile_s = {}, {}
     for name in args.models:
         for bs in args.batch_sizes:
-            for precision, comp in configs:
+            for precision, comp in eager + (compiled if name in args.compile_models else []):
                 key = f"{name}@{bs}/{precision}/{'compiled' if comp else 'eager'}"
                 model = make_model(name, bs, precision, comp, buffer)
                 t0 = time.perf_counter()
