@@ -325,7 +325,8 @@ class SeqPolicy(BasePolicy):
         With a refiner, the coarse action (and, per ``refiner_condition``, the state or DT3's hidden
         state) conditions the reverse diffusion; ``deterministic=True`` runs the reverse chain's mean
         path (start at 0, no injected noise), so the same inputs always give the same action,
-        whatever else is in the batch.
+        whatever else is in the batch (to float32 rounding: a matmul over another batch size may sum
+        in another order, ~1e-6).
         """
         coarse, condition = self.coarse_and_condition(
             states, actions, returns_to_go, timesteps, mask, last_only=True

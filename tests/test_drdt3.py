@@ -471,9 +471,11 @@ def test_context_isolation_between_envs(episodes):
     together = predict_sequence(model, obs, rew, starts)
     for env in (0, 1):
         alone = predict_sequence(model, obs[:, env : env + 1], rew[:, env : env + 1], starts[:, env : env + 1])
-        np.testing.assert_allclose(together[:, env], alone[:, 0], rtol=0, atol=1e-6, err_msg=f"env {env}")
+        # 1e-5: float32 matmuls of another batch size may sum in another order (~1e-6 apart); a leak
+        # between envs moves actions by > 1e-3 (the controls below)
+        np.testing.assert_allclose(together[:, env], alone[:, 0], rtol=0, atol=1e-5, err_msg=f"env {env}")
     fresh_at_5 = predict_sequence(model, obs[5:, 1:], rew[5:, 1:], starts[5:, 1:] | (np.arange(7) == 0)[:, None])
-    np.testing.assert_allclose(together[5:, 1], fresh_at_5[:, 0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(together[5:, 1], fresh_at_5[:, 0], rtol=0, atol=1e-5)
     # Controls. History matters: every step after the first differs from acting on a fresh context.
     every_step_fresh = predict_sequence(model, obs[:, :1], rew[:, :1], np.ones((12, 1), bool))
     assert np.abs(every_step_fresh[1:, 0] - together[1:, 0]).min() > 1e-4
@@ -481,7 +483,7 @@ def test_context_isolation_between_envs(episodes):
     other = rew.copy()
     other[1:, 1] += 2.0
     changed = predict_sequence(model, obs, other, starts)
-    np.testing.assert_allclose(changed[:, 0], together[:, 0], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(changed[:, 0], together[:, 0], rtol=0, atol=1e-5)
     assert np.abs(changed[1:5, 1] - together[1:5, 1]).max() > 1e-3
     assert np.abs(changed[6:, 1] - together[6:, 1]).max() > 1e-3
     np.testing.assert_allclose(changed[5, 1], together[5, 1], rtol=0, atol=1e-6)  # the reward fed at a reset is ignored
@@ -553,7 +555,11 @@ def check_loss_composition(model) -> None:
 
 
 def sampler_steps(model) -> int:
-    """How many times one predict call runs the refiner's noise approximator (N for DRDT3, 0 without)."""
+    """How many times one acting step runs the refiner's noise approximator (N for DRDT3, 0 without).
+
+    Counted on the module path (``policy.act``): predict's eager fast path (sb3_drdt3.fast_acting)
+    computes the same chain with functional ops, checked against ``act`` in tests/test_fast_acting.py.
+    """
     refiner = model.policy.refiner
     if refiner is None:
         return 0
@@ -565,8 +571,12 @@ def sampler_steps(model) -> int:
         return denoise(*args, **kwargs)
 
     refiner.model.denoise = counting
+    policy, k = model.policy, model.context_len
+    window = (th.zeros(1, k, policy.obs_dim), th.zeros(1, k, policy.act_dim), th.zeros(1, k),
+              th.zeros(1, k, dtype=th.long), th.arange(k)[None] == k - 1)
     try:
-        model.predict(np.zeros((1, 2), np.float32), None, np.array([True]), deterministic=True)
+        with th.no_grad():
+            policy.act(*window, deterministic=True)
     finally:
         del refiner.model.denoise
     return len(calls)

@@ -222,13 +222,15 @@ def test_yaml_files_parse_and_name_existing_envs_and_datasets() -> None:
 def test_paper_yaml_entries(name: str) -> None:
     entries = yaml.safe_load((HYPERPARAMS / f"{name}.yml").read_text())
     assert {env_id: entry["dataset"] for env_id, entry in entries.items()} == PAPER_ENTRIES
-    targets = {"Hopper-v5": 3600, "Walker2d-v5": 5000, "HalfCheetah-v5": 12000}
     for env_id, entry in entries.items():
         assert entry["n_timesteps"] == 100_000  # 50 epochs x 2000 gradient steps
         assert (entry["learning_rate"], entry["batch_size"], entry["context_len"]) == (3e-4, 2048, 6)
         assert entry["policy_kwargs"]["embed_dim"] == 128
-        if env_id in targets:
-            assert entry["target_return"] == targets[env_id]
+        # every entry: the paper's rule (eta x the best dataset return), eta 1
+        assert entry["target_return"] is None and entry["rtg_scale_factor"] == 1.0, env_id
+        assert entry.get("precision", "fp32") in ("fp32", "bf16")
+        if name != "dt":
+            assert entry["dt3_loss_reduction"] == "sum"
         if env_id.startswith(("AntMaze", "Adroit")):  # Minari's data: the paper's rule, env from the dataset
             assert entry["target_return"] is None and entry["env_from_dataset"] is True
         assert entry["return_scale"] == (100.0 if env_id.startswith("AntMaze") else 1000.0)

@@ -28,12 +28,19 @@ Hopper-v5: &mujoco
   n_diffusion_steps: 5
   dt3_loss_coef: 0.2
   dt3_loss: l1
+  dt3_loss_reduction: sum  # the paper's ||a - a~||_1 / (K a_max): summed over action dimensions
   refiner: diffusion
-  target_return: 3600  # DT (Chen et al. 2021) hopper target
+  # The paper's rule: target = rtg_scale_factor (eta) x the best dataset return (DT's fixed targets,
+  # 3600 / 5000 / 12000, ask for far more than medium-replay data reaches; benchmarks/README.md).
+  target_return: null
+  rtg_scale_factor: 1.0
   return_scale: 1000.0  # returns-to-go / 1000 inside the network (DT convention for MuJoCo)
   warmup_steps: 10000
   weight_decay: 1.0e-4
   max_grad_norm: 0.25
+  # bf16 autocast trains 1.2-1.5x faster on AMX CPUs (and on GPUs); fp32 is the library default
+  # (README, Usage). A machine without fast bf16 warns and uses fp32.
+  precision: fp32
   policy_kwargs:
     embed_dim: 128
     n_layers: 1
@@ -45,29 +52,18 @@ Hopper-v5: &mujoco
 Walker2d-v5:
   <<: *mujoco
   dataset: mujoco/walker2d/medium-v0
-  target_return: 5000  # DT walker2d target
 
 HalfCheetah-v5:
   <<: *mujoco
   dataset: mujoco/halfcheetah/medium-v0
-  target_return: 12000  # DT halfcheetah target
 
 Ant-v5:
   <<: *mujoco
   dataset: mujoco/ant/medium-v0
-  # No DT paper target for ant. 6000 is ~1.5x the D4RL ant reference max (3879.7), the same
-  # ratio as DT's hopper target to its expert (3600 vs 3234); returns-to-go above the dataset's
-  # best are what DT asks for. Ant-v5 returns are not D4RL's ant-v2 returns: sweep with
-  # model.set_target_return or set target_return: null (eta * best dataset return).
-  target_return: 6000
 
 Humanoid-v5:
   <<: *mujoco
   dataset: mujoco/humanoid/medium-v0
-  # No DT literature value for Humanoid (neither D4RL nor the DT papers have it): null applies
-  # the paper's rule, target = rtg_scale_factor (eta) * best dataset return.
-  target_return: null
-  rtg_scale_factor: 1.0
 
 AntMaze_UMaze-v4:
   <<: *mujoco
