@@ -61,7 +61,7 @@ def uptime() -> str:
         return "load average: {:.2f}, {:.2f}, {:.2f}".format(*os.getloadavg())
 
 
-def make_models(batch_size: int, threads: int):
+def make_models(batch_size: int, threads: int, precision: str = "bf16", n_heads: int | None = None):
     import gymnasium as gym
     import torch as th
 
@@ -73,7 +73,8 @@ def make_models(batch_size: int, threads: int):
         models[cls.__name__] = cls(
             "MlpSeqPolicy", gym.make("Hopper-v5"), dataset=DATASET, batch_size=batch_size, context_len=6,
             learning_rate=3e-4, warmup_steps=100, seed=0, target_return=3600, return_scale=1000.0,
-            device="cpu", policy_kwargs=dict(embed_dim=128, n_layers=1, n_heads=1, dropout=0.1),
+            device="cpu", precision=precision,
+            policy_kwargs=dict(embed_dim=128, n_layers=1, dropout=0.1, **({"n_heads": n_heads} if n_heads else {})),
         )
     return models
 
@@ -155,7 +156,7 @@ def profile(fn, top: int = 14) -> list[dict]:
     return {"total_s": total, "own_time": own, "cumulative_package": ours[:top]}
 
 
-def run_d3rlpy(npz: Path, batch_sizes: list[int], iters: int, threads: int) -> dict:
+def run_d3rlpy(npz: Path, batch_sizes: list[int], iters: int, threads: int, n_heads: int = 1) -> dict:
     if not PEER_PYTHON.exists():
         return {"error": f"{PEER_PYTHON} missing (see benchmarks/README.md)"}
     with tempfile.TemporaryDirectory() as tmp:
@@ -163,7 +164,7 @@ def run_d3rlpy(npz: Path, batch_sizes: list[int], iters: int, threads: int) -> d
         cmd = [str(PEER_PYTHON), str(ROOT / "peers" / "d3rlpy_dt.py"), "--mode", "speed", "--npz", str(npz),
                "--out", str(out), "--batch-sizes", *map(str, batch_sizes), "--iters", str(iters),
                "--threads", str(threads), "--context-len", "6", "--embed-dim", "128", "--n-layers", "1",
-               "--n-heads", "1"]
+               "--n-heads", str(n_heads)]
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
         if proc.returncode != 0:
             return {"error": proc.stderr[-3000:]}
@@ -179,6 +180,10 @@ def main() -> None:
     parser.add_argument("--predict-steps", type=int, default=200)
     parser.add_argument("--predict-repeats", type=int, default=3)
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd DRDT3 predict")
+    parser.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
+                        help="our training path (bf16: the benchmarks' fast path; see train_speed.py for both)")
+    parser.add_argument("--n-heads", type=int, default=None, help="attention heads (default: the library's)")
+    parser.add_argument("--no-onnx", action="store_true", help="skip onnxruntime's predict latency")
     parser.add_argument("--out", type=Path, default=RESULTS / "speed.json")
     parser.add_argument("--markdown-only", action="store_true", help="rewrite the .md from an existing --out")
     args = parser.parse_args()
@@ -195,20 +200,21 @@ def main() -> None:
     npz = export(DATASET)
     result: dict = {
         "dataset": DATASET, "threads": args.threads, "torch": th.__version__, "python": platform.python_version(),
-        "cpu_count": os.cpu_count(), "uptime_start": uptime(), "config": "embed 128, 1 layer, 1 head, K=6, dropout 0.1",
+        "cpu_count": os.cpu_count(), "uptime_start": uptime(), "config": "",
         "train": {}, "train_rounds": [], "d3rlpy_rounds": [], "targets": TARGETS,
     }
     print(result["uptime_start"], flush=True)
 
-    models = {bs: make_models(bs, args.threads) for bs in args.batch_sizes}
-    buffer = models[args.batch_sizes[0]]["DRDT3"]._get_buffer()
+    models = {bs: make_models(bs, args.threads, args.precision, args.n_heads) for bs in args.batch_sizes}
+    buffer = models[args.batch_sizes[0]]["DRDT3"].setup_dataset()
     for bs_models in models.values():
         for model in bs_models.values():
-            model._buffer = buffer  # one loaded dataset, same windows distribution for all
-            model._init_from_buffer(buffer)
+            model.setup_dataset(buffer)  # one loaded dataset, same windows distribution for all
+    n_heads = models[args.batch_sizes[0]]["DRDT3"].policy.n_heads
+    result["config"] = f"embed 128, 1 layer, {n_heads} head(s), K=6, dropout 0.1, training precision {args.precision}"
 
     for rnd in range(args.rounds):
-        peer = run_d3rlpy(npz, args.batch_sizes, args.iters, args.threads)
+        peer = run_d3rlpy(npz, args.batch_sizes, args.iters, args.threads, n_heads)  # the same size as ours
         result["d3rlpy_rounds"].append({"uptime": uptime(), **peer})
         print("d3rlpy round", rnd, json.dumps(peer.get("batch", peer))[:300], flush=True)
         ours = {}
@@ -256,6 +262,15 @@ def main() -> None:
         predict["d3rlpy DT"] = {"n_envs=1": {"ms_per_call": min(peer_predict), "ms_per_env_step": min(peer_predict),
                                              "cpu_ms_per_call": min(peer_cpu)}}
     result["predict"] = predict
+    if not args.no_onnx:
+        sys.path.insert(0, str(ROOT))
+        from onnx_latency import time_onnx_predict
+
+        for name, model in models[args.batch_sizes[0]].items():
+            rollouts = {n: rollout_inputs(buffer, n, args.predict_steps) for n in (1, 16)}
+            onnx = time_onnx_predict(model, rollouts, repeats=args.predict_repeats, threads=args.threads)
+            predict[f"{name}, ONNX (onnxruntime)"] = onnx
+            print(f"  predict {name} onnxruntime: 1 env {onnx['n_envs=1']['ms_per_call']:.2f} ms", flush=True)
 
     # Parameters.
     params = {}
