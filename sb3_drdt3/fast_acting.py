@@ -89,12 +89,32 @@ class FastActor:
         self._masks: dict[bytes, tuple] = {}
 
     # ------------------------------------------------------------------ prepared weights
-    def _version_key(self) -> tuple:
-        return tuple((t.data_ptr(), t._version) for t in self._tensors)
+    def _version_key(self) -> tuple | None:
+        """Where and at which version the policy's tensors are now; None when its structure changed.
+
+        Read through the modules' own slots (not a list of the tensors kept from the preparation), so a
+        parameter or buffer replaced by another tensor (``load_state_dict(..., assign=True)``) counts as
+        a change; a replaced submodule makes the key None. (Dict lookups: far cheaper than walking
+        ``policy.parameters()`` at every step.)
+        """
+        if not all(modules.get(name) is child for modules, name, child in self._children):
+            return None
+        try:
+            return tuple((t.data_ptr(), t._version) for t in [slots[name] for slots, name in self._slots])
+        except (KeyError, AttributeError):  # a tensor deleted or set to None
+            return None
+
+    def _index(self, policy: Any) -> None:
+        """Record the slots that hold the policy's tensors and submodules (for :meth:`_version_key`)."""
+        self._slots, self._children = [], []
+        for module in policy.modules():
+            for slots in (module._parameters, module._buffers):
+                self._slots += [(slots, name) for name, t in slots.items() if t is not None]
+            self._children += [(module._modules, name, child) for name, child in module._modules.items()]
 
     def _prepare(self) -> None:
         policy = self._policy()
-        self._tensors = [*policy.parameters(), *policy.buffers()]
+        self._index(policy)
         self._key = self._version_key()
         self._masks = {}
         dt3 = policy.dt3

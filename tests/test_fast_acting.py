@@ -148,6 +148,24 @@ def test_prepared_weights_follow_updates():
     np.testing.assert_allclose(after, module_act(policy, context, True, seed=0), rtol=0, atol=1e-5)
 
 
+def test_prepared_weights_follow_replaced_tensors():
+    """Parameters replaced by other tensors (``load_state_dict(assign=True)``: nothing is updated in
+    place, so no version counter moves) are picked up too, as is a replaced submodule."""
+    policy, other = make_policy(seed=0), make_policy(seed=1)
+    context = random_context(policy, 3)
+    with th.inference_mode():
+        before = fast_actor(policy)(context, True)
+    policy.load_state_dict({k: v.clone() for k, v in other.state_dict().items()}, assign=True)
+    with th.inference_mode():
+        after = fast_actor(policy)(context, True).double()
+    assert not th.allclose(before.double(), after)
+    np.testing.assert_allclose(after, module_act(policy, context, True, seed=0), rtol=0, atol=1e-5)
+    policy.refiner = copy.deepcopy(make_policy(seed=2).refiner)
+    with th.inference_mode():
+        swapped = fast_actor(policy)(context, True).double()
+    np.testing.assert_allclose(swapped, module_act(policy, context, True, seed=0), rtol=0, atol=1e-5)
+
+
 @pytest.mark.parametrize(
     "kwargs",
     [{"sequence_model": "attention_mamba"}, {"ttt_mini_batch_size": 4},
