@@ -179,6 +179,12 @@ class DRDT3(BaseAlgorithm):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}.")
         if refiner_type is None and dt3_loss is None:
             raise ValueError("Without a refiner the DT3 loss is the only loss: set dt3_loss='l1' or 'l2'.")
+        if refiner_stop_gradient and dt3_loss is None:
+            raise ValueError(
+                "refiner_stop_gradient=True leaves the DT3 loss as the sequence model's only training signal, "
+                "and dt3_loss=None removes it (the sequence model would never train): set dt3_loss='l1' or "
+                "'l2', or refiner_stop_gradient=False."
+            )
 
         self.dataset = dataset
         self.seed = seed

@@ -700,6 +700,28 @@ def test_default_target_return_when_the_best_return_is_negative():
     assert state.returns_to_go[0, -1] == pytest.approx(best / 1.5, rel=1e-6)
 
 
+@pytest.mark.parametrize("condition", ["coarse", "coarse_state", "coarse_hidden"])
+def test_refiner_stop_gradient_keeps_the_diffusion_loss_out_of_the_sequence_model(episodes, condition):
+    """With refiner_stop_gradient the diffusion loss reaches the refiner only (DT3's parameters get no
+    gradient from it); without it, it reaches both. Together with dt3_loss=None nothing would train
+    DT3: refused."""
+    grads = {}
+    for stop in (False, True):
+        model = make_model(episodes, refiner_stop_gradient=stop, policy_kwargs=dict(refiner_condition=condition))
+        model.setup_dataset()
+        randomise_weights(model)  # (at init the refiner's adaLN-Zero output ignores its condition)
+        batch = model._get_buffer().sample(16, model.context_len, rng=np.random.default_rng(0))
+        model.policy.zero_grad(set_to_none=True)
+        model.compute_losses(*model.policy.batch_to_tensors(batch))["diffusion_loss"].backward()
+        grads[stop] = [
+            0.0 if p.grad is None else float(p.grad.abs().sum()) for p in model.policy.dt3.parameters()
+        ], [0.0 if p.grad is None else float(p.grad.abs().sum()) for p in model.policy.refiner.parameters()]
+    assert sum(grads[False][0]) > 0 and sum(grads[True][0]) == 0
+    assert sum(grads[True][1]) > 0
+    with pytest.raises(ValueError, match="refiner_stop_gradient"):
+        make_model(episodes, refiner_stop_gradient=True, dt3_loss=None)
+
+
 def test_bad_input_errors(episodes):
     with pytest.raises(ValueError, match="Box action space"):
         DRDT3("MlpSeqPolicy", gym.make("CartPole-v1"), dataset=episodes)
