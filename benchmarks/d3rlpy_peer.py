@@ -35,6 +35,7 @@ def run_d3rlpy(spec: dict, eval_every: int | None = None) -> dict:
             "--target-return", str(spec["target_return"]),
             "--context-len", str(spec["context_len"]), "--learning-rate", str(spec["learning_rate"]),
             "--warmup-steps", str(spec["warmup_steps"]), "--threads", str(spec["threads"]),
+            *(["--n-heads", str(spec["n_heads"])] if "n_heads" in spec else []),  # DT's size = ours
         ]
         proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)  # d3rlpy_logs/ lands in tmp
         if proc.returncode != 0:

@@ -117,6 +117,16 @@ def best_return(dataset: str) -> float:
     return float(np.max(load_trajectories(DATASETS[dataset]).episode_returns))
 
 
+def library_heads() -> int:
+    """sb3_drdt3's default attention-head count (what our runs use unless a variant says otherwise;
+    d3rlpy's DT gets the same)."""
+    import inspect
+
+    from sb3_drdt3.policies import SeqPolicy
+
+    return int(inspect.signature(SeqPolicy.__init__).parameters["n_heads"].default)
+
+
 def run_dir(spec: dict) -> Path:
     return RUNS / spec["study"] / f"{spec['algo']}__{spec['dataset']}__s{spec['seed']}"
 
@@ -433,7 +443,8 @@ def main() -> None:
         dict(study=args.grid, algo=algo, dataset=ds, seed=seed, steps=cfg["steps"], eval_every=cfg["eval_every"],
              batch_size=args.batch_size, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, eta=ETA,
              target_return=ETA * best[ds], learning_rate=args.learning_rate, warmup_steps=cfg["steps"] // 10,
-             context_len=args.context_len, precision=args.precision, threads=args.threads)
+             context_len=args.context_len, precision=args.precision, threads=args.threads,
+             **({"n_heads": library_heads()} if algo == "d3rlpy_dt" else {}))  # d3rlpy's DT at our size
         for algo, ds, seed in cfg["runs"] if not args.only or algo in args.only
     ]
     done = {key(r) for r in load_runs(args.out) if "error" not in r}

@@ -56,7 +56,8 @@ class SeqPolicy(BasePolicy):
     :param max_timestep: size of the timestep embedding; later timesteps are clamped to its last row.
     :param embed_dim: token width.
     :param n_layers: number of sequence blocks.
-    :param n_heads: attention (and TTT) heads.
+    :param n_heads: attention (and, unless ``ttt_n_heads``, TTT) heads. 4 by default: the paper uses
+        multi-head attention, and 4 heads won the head sweep on hopper-medium (``benchmarks/README.md``).
     :param sequence_model: ``"attention_ttt"`` (DT3, the default), ``"gpt"`` (GPT-2 blocks: DT) or
         ``"attention_mamba"``.
     :param dropout: dropout in the sequence model.
@@ -86,7 +87,7 @@ class SeqPolicy(BasePolicy):
         max_timestep: int = 1000,
         embed_dim: int = 128,
         n_layers: int = 1,
-        n_heads: int = 1,
+        n_heads: int = 4,
         sequence_model: str = "attention_ttt",
         dropout: float = 0.1,
         ttt_inner: str = "ln_residual",

@@ -148,7 +148,7 @@ def run_quickstart(
         # bf16 autocast: the training fast path (fp32 with a warning where the CPU lacks bf16).
         kwargs = dict(batch_size=256, warmup_steps=100, learning_rate=LinearSchedule(1e-3, 1e-4, 1.0),
                       return_scale=100.0, precision="bf16")
-        policy_kwargs = dict(embed_dim=64, n_heads=1)
+        policy_kwargs = dict(embed_dim=64)
     else:
         _ensure_minari_dataset(dataset)
         kwargs, policy_kwargs = dict(batch_size=256), {}

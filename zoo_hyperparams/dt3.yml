@@ -42,7 +42,8 @@ Hopper-v5: &mujoco
   policy_kwargs:
     embed_dim: 128
     n_layers: 1
-    n_heads: 1
+    # multi-head attention (the paper); 4 heads chosen by benchmarks/study.py --grid heads (README)
+    n_heads: 4
     sequence_model: attention_ttt
     dropout: 0.1
   vec_env_wrapper: sb3_drdt3.wrappers.VecRewardFeedback

@@ -43,7 +43,7 @@ class DT3Network(nn.Module):
         context_len: int = 6,
         embed_dim: int = 128,
         n_layers: int = 1,
-        n_heads: int = 1,
+        n_heads: int = 4,
         max_timestep: int = 1000,
         sequence_model: str = "attention_ttt",
         dropout: float = 0.1,
