@@ -18,7 +18,7 @@ if TYPE_CHECKING:
     from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
     from sb3_drdt3.wrappers import VecRewardFeedback
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 _LAZY = {
     "DRDT3": "sb3_drdt3.drdt3",

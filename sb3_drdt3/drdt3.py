@@ -52,6 +52,18 @@ SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
 _UNSET: Any = object()  # (an argument not given)
 
 
+def _cpu_flags() -> set[str] | None:
+    """The CPU's feature flags from /proc/cpuinfo (Linux), or None where they cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return None
+
+
 def bf16_support(device: th.device) -> tuple[bool, str]:
     """Whether bf16 autocast runs fast on ``device``, and if not why (for the fallback warning)."""
     if device.type == "cuda":
@@ -62,7 +74,11 @@ def bf16_support(device: th.device) -> tuple[bool, str]:
         if not th.backends.mkldnn.is_available() or check is None:
             return False, "this torch build has no oneDNN bf16 kernels"
         if not check():
-            return False, "this CPU lacks AVX512-BF16/AMX (no fast bf16 matmuls)"
+            return False, "oneDNN has no bf16 kernels for this CPU"
+        flags = _cpu_flags()
+        if flags is not None and not flags & {"avx512_bf16", "amx_bf16"}:
+            # oneDNN also runs bf16 on plain AVX512 by converting, which is no faster than fp32
+            return False, "this CPU lacks AVX512-BF16 and AMX-BF16 (bf16 would be emulated, no faster than fp32)"
         return True, ""
     return False, f"bf16 autocast is not set up for device type {device.type!r}"
 
@@ -193,8 +209,10 @@ class DRDT3(BaseAlgorithm):
         # The loaded training data, and whether setup_dataset has checked it and initialised from it.
         self._buffer: TrajectoryBuffer | None = None
         self._dataset_ready = False
-        # True while the target return is to follow the paper's rule once the dataset is set up.
+        # Whether the target return follows the paper's rule (applied, again, by every setup_dataset),
+        # and whether the policy's buffer holds a target yet (chosen, or by the rule).
         self._target_return_rule = target_return is None
+        self._target_return_applied = False
         if env is None and dataset is not None:
             self._buffer = self._load_dataset(dataset)
             env = self._buffer.make_env(eval_env=True)
@@ -277,7 +295,7 @@ class DRDT3(BaseAlgorithm):
             self.policy.compile()  # acting too: predict goes through the policy's __call__ (compiled per n_envs)
 
     def _load_legacy_attributes(self) -> None:
-        """Attributes of zips saved before 0.3 under other names (``load`` puts them in ``__dict__``)."""
+        """Attributes of zips saved by 0.1 under other names (``load`` puts them in ``__dict__``)."""
         attrs = self.__dict__
         if "refiner" in attrs:  # the refiner's type was the attribute `refiner` (now the policy's module only)
             attrs["refiner_type"] = attrs.pop("refiner")
@@ -373,9 +391,11 @@ class DRDT3(BaseAlgorithm):
             self.policy.set_statistics(buffer.obs_mean, buffer.obs_std)
         self.ref_min_score, self.ref_max_score = buffer.ref_min_score, buffer.ref_max_score
         if self._target_return_rule:
+            # The rule stays in force (a later setup_dataset with other data re-applies it).
             best = float(np.max(buffer.episode_returns))
             eta = self.rtg_scale_factor
-            self.set_target_return(best * eta if best >= 0 else best / eta)
+            self.policy.set_target_return(best * eta if best >= 0 else best / eta)
+            self._target_return_applied = True
 
     # ------------------------------------------------------------------ env handling
     @staticmethod
@@ -403,7 +423,11 @@ class DRDT3(BaseAlgorithm):
         """The return-to-go every new episode starts from: the policy's ``target_return`` buffer (saved
         with the weights). ``None`` until chosen or set from the dataset by the paper's rule
         (:meth:`setup_dataset`). Setting ``None`` goes back to the rule."""
-        if self.__dict__.get("_target_return_rule", True) or self.__dict__.get("policy") is None:
+        if self.__dict__.get("policy") is None:
+            return None
+        rule = self.__dict__.get("_target_return_rule", True)
+        # (zips from before `_target_return_applied` existed: a value was set iff the rule was off)
+        if not self.__dict__.get("_target_return_applied", not rule):
             return None
         return float(self.policy.target_return.item())
 
@@ -413,6 +437,7 @@ class DRDT3(BaseAlgorithm):
             self.set_target_return(value)
             return
         self._target_return_rule = True
+        self._target_return_applied = False
         if self._dataset_ready:
             self._init_from_buffer(self._buffer)  # type: ignore[arg-type]
 
@@ -420,6 +445,7 @@ class DRDT3(BaseAlgorithm):
         """Change the return-to-go new episodes start from (e.g. to sweep target returns)."""
         self.policy.set_target_return(float(target_return))
         self._target_return_rule = False
+        self._target_return_applied = True
 
     @property
     def refiner(self) -> str | None:

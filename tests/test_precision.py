@@ -132,3 +132,18 @@ def test_compiled_step_matches_eager_step():
     got = compiled._loss_function()(*tensors)["loss"]
     assert compiled._loss_function() is compiled._loss_function()  # compiled once, reused
     th.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+
+
+def test_target_rule_follows_each_dataset():
+    """target_return=None: eta x the best return of whichever dataset is set up last (not the first)."""
+    first, second = fixed_buffer(0), fixed_buffer(1)
+    model = DT3("MlpSeqPolicy", Box5Env(), dataset=first, batch_size=16, context_len=4, seed=0,
+                rtg_scale_factor=1.5, policy_kwargs=dict(embed_dim=16, n_heads=2))
+    assert model.target_return is None  # nothing chosen, no data set up yet
+    model.setup_dataset()
+    assert model.target_return == pytest.approx(1.5 * float(np.max(first.episode_returns)), rel=1e-6)
+    model.setup_dataset(second)
+    assert model.target_return == pytest.approx(1.5 * float(np.max(second.episode_returns)), rel=1e-6)
+    model.set_target_return(7.0)  # chosen by the user: kept whatever the data
+    model.setup_dataset(first)
+    assert model.target_return == 7.0
