@@ -128,6 +128,7 @@ def run_quickstart(
     """
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.utils import LinearSchedule
 
     from sb3_drdt3 import DRDT3, DT
@@ -165,7 +166,7 @@ def run_quickstart(
         log_dir = out / name
         model.set_logger(configure(str(log_dir), ["csv"]))
         eval_cb = EvalCallback(
-            env_factory(), eval_freq=max(1, steps // curve_points), n_eval_episodes=curve_episodes,
+            Monitor(env_factory()), eval_freq=max(1, steps // curve_points), n_eval_episodes=curve_episodes,
             log_path=str(log_dir), verbose=0,
         )
         model.learn(steps, callback=eval_cb, log_interval=max(1, steps // 50), progress_bar=progress_bar)
