@@ -30,6 +30,7 @@ import numpy as np
 import torch as th
 import torch.nn.functional as F
 
+from sb3_drdt3.context import window_mask
 from sb3_drdt3.nn.blocks import AttentionTTTBlock, GPTBlock
 from sb3_drdt3.nn.noise_approximator import GatedMLP
 
@@ -221,7 +222,7 @@ class FastActor:
         policy = self._policy()
         states, actions, rtg, timesteps, lengths = context
         n, K = rtg.shape
-        window = np.arange(K)[None, :] >= (K - lengths)[:, None]  # (n, K) True on real steps (left padding)
+        window = window_mask(lengths, K)  # (n, K) True on real steps (left padding)
         # Preprocess in numpy: the network's inputs [rtg / scale | normalised state | action], zero on padding.
         x = np.concatenate(
             (rtg[..., None] / np.float32(policy.return_scale), (states - self.obs_mean) / self.obs_std, actions), axis=-1

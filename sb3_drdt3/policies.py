@@ -13,7 +13,7 @@ These statistics are buffers of the policy, so a saved model predicts without it
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -22,6 +22,8 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.utils import get_device
 
+from sb3_drdt3 import context as seq_context
+from sb3_drdt3.context import SeqContext  # (importable from here too, as before the context module)
 from sb3_drdt3.data import check_action_space, flatten_observation, flatten_space
 from sb3_drdt3.fast_acting import fast_actor
 from sb3_drdt3.nn import DiffusionRefiner, DT3Network
@@ -29,20 +31,6 @@ from sb3_drdt3.serialization import load_policy_file
 from sb3_drdt3.wrappers import get_prev_rewards
 
 REFINER_CONDITIONS = ("coarse", "coarse_state", "coarse_hidden")
-
-
-class SeqContext(NamedTuple):
-    """The rolling K-step context of ``n_envs`` episodes, left-aligned like the training windows.
-
-    Real steps occupy the last ``lengths[b]`` of the K slots of row ``b``; the newest step is at
-    position K-1. All arrays are numpy, so SB3's evaluation loops can pass them back verbatim.
-    """
-
-    states: np.ndarray  # (n_envs, K, obs_dim) raw (flattened) observations
-    actions: np.ndarray  # (n_envs, K, act_dim) actions taken, scaled to [-1, 1]
-    returns_to_go: np.ndarray  # (n_envs, K) raw (unscaled) returns-to-go
-    timesteps: np.ndarray  # (n_envs, K) int64 step index within the episode
-    lengths: np.ndarray  # (n_envs,) int64 number of real steps in the window (0 = no step yet)
 
 
 class SeqPolicy(BasePolicy):
@@ -338,14 +326,7 @@ class SeqPolicy(BasePolicy):
 
     def initial_context(self, n_envs: int) -> SeqContext:
         """An empty context for ``n_envs`` episodes (no step seen yet)."""
-        k = self.context_len
-        return SeqContext(
-            states=np.zeros((n_envs, k, self.obs_dim), dtype=np.float32),
-            actions=np.zeros((n_envs, k, self.act_dim), dtype=np.float32),
-            returns_to_go=np.zeros((n_envs, k), dtype=np.float32),
-            timesteps=np.zeros((n_envs, k), dtype=np.int64),
-            lengths=np.zeros(n_envs, dtype=np.int64),
-        )
+        return seq_context.initial_context(n_envs, self.context_len, self.obs_dim, self.act_dim)
 
     def advance_context(
         self,
@@ -354,7 +335,8 @@ class SeqPolicy(BasePolicy):
         episode_start: np.ndarray,
         rewards: np.ndarray | None,
     ) -> SeqContext:
-        """Append the new step to every row, resetting rows where ``episode_start`` is True.
+        """Append the new step to every row, resetting rows where ``episode_start`` is True
+        (:func:`sb3_drdt3.context.advance_context`, from this policy's target return).
 
         :param observations: ``(n_envs, obs_dim)`` flattened raw observations.
         :param episode_start: ``(n_envs,)`` bool.
@@ -364,36 +346,10 @@ class SeqPolicy(BasePolicy):
         :raises ValueError: ``rewards`` of the wrong length, or a non-finite reward (or one whose
             return-to-go leaves float32's range) for a continuing row; nothing is changed then.
         """
-        fresh = episode_start | (context.lengths == 0)
-        if rewards is None:
-            if not np.all(fresh):
-                raise RuntimeError(
-                    "DRDT3 needs the previous step's reward to update the return-to-go, but the "
-                    "observation carries none. Wrap the env you evaluate on with `model.wrap_env(env)` "
-                    "(EvalCallback envs and the model's own env are wrapped for you), or pass "
-                    "`rewards=` to `model.predict` in a hand-written loop."
-                )
-            rewards = np.zeros(len(fresh))
-        last_rtg = context.returns_to_go[:, -1].astype(np.float64)
-        rewards, next_rtg = _checked_rewards(rewards, fresh, last_rtg)
-        # Shift every window left by one and write the new step into the last slot (all four are set below).
-        states, actions, rtg, timesteps = (_shifted_left(x) for x in context[:4])
-        lengths = np.minimum(context.lengths + 1, self.context_len)
-
-        target = float(self.target_return.item())
-        rtg[:, -1] = np.where(fresh, target, next_rtg)
-        timesteps[:, -1] = np.where(fresh, 0, context.timesteps[:, -1] + 1)
-        states[:, -1] = observations
-        actions[:, -1] = 0.0
-        if np.any(fresh):
-            # A fresh row forgets everything before the new step.
-            old = ~fresh
-            states[fresh, :-1] = 0.0
-            actions[fresh, :-1] = 0.0
-            rtg[fresh, :-1] = 0.0
-            timesteps[fresh, :-1] = 0
-            lengths = np.where(old, lengths, 1)
-        return SeqContext(states, actions, rtg, timesteps, lengths)
+        return seq_context.advance_context(
+            context, observations, episode_start, rewards, float(self.target_return.item()),
+            check_rewards=_next_returns_to_go, missing_rewards=_MISSING_REWARDS,
+        )
 
     def predict(  # type: ignore[override]
         self,
@@ -468,8 +424,7 @@ class SeqPolicy(BasePolicy):
 
     def _window_mask(self, lengths: np.ndarray) -> np.ndarray:
         """``(n, K)`` bool, True on the real steps of left-aligned windows holding ``lengths`` ``(n,)`` steps."""
-        k = self.context_len
-        return np.arange(k)[None, :] >= (k - np.asarray(lengths))[:, None]
+        return seq_context.window_mask(lengths, self.context_len)
 
     def _act_on_context(self, context: SeqContext, deterministic: bool) -> th.Tensor:
         """The newest step's action ``(n_envs, act_dim)`` in ``[-1, 1]`` for ``context``, on this device."""
@@ -494,12 +449,12 @@ _FLOAT32_MAX = float(np.finfo(np.float32).max)
 _CONTEXT_FIELDS = ("states", "actions", "returns_to_go", "timesteps", "lengths")
 
 
-def _shifted_left(window: np.ndarray) -> np.ndarray:
-    """A new array with ``window``'s steps ``(n_envs, K, ...)`` moved one slot left; the last slot is
-    left unset (``np.roll`` without its copies)."""
-    out = np.empty_like(window)
-    out[:, :-1] = window[:, 1:]
-    return out
+_MISSING_REWARDS = (
+    "DRDT3 needs the previous step's reward to update the return-to-go, but the "
+    "observation carries none. Wrap the env you evaluate on with `model.wrap_env(env)` "
+    "(EvalCallback envs and the model's own env are wrapped for you), or pass "
+    "`rewards=` to `model.predict` in a hand-written loop."
+)
 
 
 def _real_array(value: Any, what: str) -> np.ndarray:
@@ -631,6 +586,11 @@ def _checked_rewards(rewards: Any, fresh: np.ndarray, last_rtg: np.ndarray) -> t
             "Scale the rewards down (and the target return with them)."
         )
     return values, next_rtg
+
+
+def _next_returns_to_go(rewards: Any, fresh: np.ndarray, last_rtg: np.ndarray) -> np.ndarray:
+    """:func:`_checked_rewards` as the :data:`sb3_drdt3.context.RewardCheck` of ``advance_context``."""
+    return _checked_rewards(rewards, fresh, last_rtg)[1]
 
 
 def _checked_context(state: Any, n_envs: int, k: int, obs_dim: int, act_dim: int) -> SeqContext:

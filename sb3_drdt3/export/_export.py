@@ -25,6 +25,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
+from sb3_drdt3.context import window_mask
 from sb3_drdt3.data.spaces import dict_key_order, flatten_space
 from sb3_drdt3.export._runtime import (
     _EXPORT_HINT,
@@ -157,7 +158,7 @@ def _example_inputs(policy: SeqPolicy, stochastic: bool, batch: int) -> tuple[th
     timesteps = th.randint(0, max(policy.max_timestep, 2) + 5, (batch, k), generator=gen)
     lengths = th.arange(batch) % k + 1
     lengths[0] = k
-    mask = th.arange(k)[None, :] >= (k - lengths)[:, None]
+    mask = th.from_numpy(window_mask(lengths.numpy(), k))
     inputs = (states, actions, rtg, timesteps, mask)
     if stochastic:
         inputs += (th.randn((policy.n_diffusion_steps, batch, policy.act_dim), generator=gen),)

@@ -1,7 +1,10 @@
 """Acting with an exported policy: numpy + onnxruntime only (no torch, no Stable-Baselines3).
 
-This module imports nothing from the rest of the package (only the standard library, numpy and,
-when a policy is built, onnxruntime), so it can also be copied alone onto a machine without torch.
+This module imports nothing from the rest of the package but :mod:`sb3_drdt3.context` (the K-step
+context rule it shares with :class:`sb3_drdt3.policies.SeqPolicy`, numpy only), besides the standard
+library, numpy and, when a policy is built, onnxruntime. To run it on a machine without torch and
+without sb3_drdt3, copy this file and ``sb3_drdt3/context.py`` into one folder: there the runtime
+imports ``context`` as a sibling module.
 
 The graph that :func:`sb3_drdt3.export.export_onnx` writes computes one acting step for ``B`` envs
 (``B`` is a dynamic axis) from their raw K-step context windows, exactly the arrays of
@@ -55,9 +58,14 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
+
+try:
+    from sb3_drdt3.context import SeqContext, advance_context, initial_context, window_mask
+except ImportError:  # copied next to context.py, without the package (see the module docstring)
+    from context import SeqContext, advance_context, initial_context, window_mask  # type: ignore[no-redef]
 
 #: Key of the JSON metadata document in the ONNX file's ``metadata_props``.
 METADATA_KEY = "sb3_drdt3"
@@ -72,15 +80,9 @@ OUTPUT_NAMES: tuple[str, ...] = ("action", "scaled_action")
 _EXPORT_HINT = "pip install sb3_drdt3[export]"
 
 
-class OnnxContext(NamedTuple):
-    """The rolling K-step context of ``n_envs`` episodes: the same fields, in the same order and with
-    the same meaning, as :class:`sb3_drdt3.policies.SeqContext` (either policy accepts the other's)."""
-
-    states: np.ndarray  # (n_envs, K, obs_dim) float32 raw (flattened) observations
-    actions: np.ndarray  # (n_envs, K, act_dim) float32 actions taken, scaled to [-1, 1]
-    returns_to_go: np.ndarray  # (n_envs, K) float32 raw returns-to-go
-    timesteps: np.ndarray  # (n_envs, K) int64 step index within the episode
-    lengths: np.ndarray  # (n_envs,) int64 number of real steps in the window (0 = no step yet)
+#: The rolling K-step context of ``n_envs`` episodes: :class:`sb3_drdt3.context.SeqContext`, the
+#: context of :class:`sb3_drdt3.policies.SeqPolicy` (either policy accepts the other's).
+OnnxContext = SeqContext
 
 
 # ---------------------------------------------------------------------- JSON helpers (shared with export)
@@ -208,64 +210,24 @@ class OnnxSeqPolicy:
     # ------------------------------------------------------------------ context
     def initial_context(self, n_envs: int) -> OnnxContext:
         """An empty context for ``n_envs`` episodes (no step seen yet)."""
-        k = self.context_len
-        return OnnxContext(
-            states=np.zeros((n_envs, k, self.obs_dim), dtype=np.float32),
-            actions=np.zeros((n_envs, k, self.act_dim), dtype=np.float32),
-            returns_to_go=np.zeros((n_envs, k), dtype=np.float32),
-            timesteps=np.zeros((n_envs, k), dtype=np.int64),
-            lengths=np.zeros(n_envs, dtype=np.int64),
-        )
+        return initial_context(n_envs, self.context_len, self.obs_dim, self.act_dim)
 
     def advance_context(
         self, context: OnnxContext, observations: np.ndarray, episode_start: np.ndarray, rewards: Any
     ) -> OnnxContext:
         """Append the new step to every row, resetting rows where ``episode_start`` is True.
 
-        The same rule as :meth:`sb3_drdt3.policies.SeqPolicy.advance_context`: a fresh row starts at
-        the target return and timestep 0; a continuing row's return-to-go drops by its reward.
+        The same rule as :meth:`sb3_drdt3.policies.SeqPolicy.advance_context` (both are
+        :func:`sb3_drdt3.context.advance_context`): a fresh row starts at the target return and
+        timestep 0; a continuing row's return-to-go drops by its reward.
 
         :param observations: ``(n_envs, obs_dim)`` flattened raw observations.
         :param episode_start: ``(n_envs,)`` bool.
         :param rewards: ``(n_envs,)`` rewards of the previous step (needed for continuing rows).
         :return: the new context; the newest action slot holds a zero placeholder.
         """
-        fresh = episode_start | (context.lengths == 0)
-        if rewards is None:
-            if not np.all(fresh):
-                raise RuntimeError(
-                    "The policy needs the previous step's reward to update the return-to-go, but none was "
-                    "given: pass `rewards=` (the rewards returned with this observation) to predict, or "
-                    "wrap a VecEnv with sb3_drdt3.wrappers.VecRewardFeedback."
-                )
-            rewards = np.zeros(len(fresh))
-        rewards = np.asarray(rewards, dtype=np.float64).reshape(-1)
-        if rewards.shape[0] != len(fresh):
-            raise ValueError(f"rewards has {rewards.shape[0]} entries for {len(fresh)} envs: pass one per env.")
-        rewards = np.where(fresh, 0.0, rewards)  # a fresh row ignores its reward
-        bad = np.flatnonzero(~np.isfinite(rewards))
-        if bad.size:
-            raise ValueError(f"A non-finite reward (envs {bad.tolist()}) would make the return-to-go non-finite.")
-        states = np.roll(context.states, -1, axis=1)
-        actions = np.roll(context.actions, -1, axis=1)
-        rtg = np.roll(context.returns_to_go, -1, axis=1)
-        timesteps = np.roll(context.timesteps, -1, axis=1)
-        lengths = np.minimum(context.lengths + 1, self.context_len)
-
-        last_rtg = context.returns_to_go[:, -1].astype(np.float64)
         target = float(np.float32(self.target_return))  # SeqPolicy keeps it in a float32 buffer
-        rtg[:, -1] = np.where(fresh, target, last_rtg - rewards)
-        timesteps[:, -1] = np.where(fresh, 0, context.timesteps[:, -1] + 1)
-        states[:, -1] = observations
-        actions[:, -1] = 0.0
-        if np.any(fresh):
-            old = ~fresh
-            states[fresh, :-1] = 0.0
-            actions[fresh, :-1] = 0.0
-            rtg[fresh, :-1] = 0.0
-            timesteps[fresh, :-1] = 0
-            lengths = np.where(old, lengths, 1)
-        return OnnxContext(states, actions, rtg, timesteps, lengths)
+        return advance_context(context, observations, episode_start, rewards, target)
 
     def flatten_observation(self, observation: Any) -> tuple[np.ndarray, bool]:
         """``observation`` (one, or a batch of ``n``; a dict of arrays for a Dict space) ->
@@ -343,8 +305,7 @@ class OnnxSeqPolicy:
                 f"{self.path!r} is a deterministic graph (it takes no noise): pass deterministic=True, or "
                 "export the model with export_onnx(model, path, deterministic=False) for stochastic actions."
             )
-        k = self.context_len
-        mask = np.arange(k)[None, :] >= (k - context.lengths)[:, None]
+        mask = window_mask(context.lengths, self.context_len)
         feeds = dict(zip(INPUT_NAMES, (*context[:4], mask)))
         if self.stochastic_graph:
             shape = (self.n_diffusion_steps, context.lengths.shape[0], self.act_dim)
