@@ -285,6 +285,7 @@ def model_zip_path(path: str | os.PathLike) -> pathlib.Path:
 
 
 def _pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (also used for the dataset builds' staging folders, data/_minari.py)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

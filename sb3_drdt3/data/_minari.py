@@ -24,6 +24,7 @@ from minari.namespace import create_namespace, list_local_namespaces
 from minari.storage.datasets_root_dir import get_dataset_path
 
 from sb3_drdt3.data.errors import DatasetError
+from sb3_drdt3.serialization import _pid_alive
 
 #: Messages of Minari's "optional metadata missing" warnings, silenced while we write datasets.
 _MINARI_NOISE = r"`(code_permalink|author|author_email|algorithm_name|description|eval_env)` is set to None"
@@ -188,16 +189,6 @@ def check_ref_scores(ref_min_score: float | None, ref_max_score: float | None) -
 #: Hidden folder of the local Minari store where datasets are built (Minari lists no hidden folder).
 STAGING_DIR = ".sb3_drdt3-staging"
 _BUILD_LOCK = threading.Lock()
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _remove_stale_staging(staging: pathlib.Path) -> None:
