@@ -42,9 +42,6 @@ import os
 import subprocess
 import sys
 import time
-import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from multiprocessing import get_context
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -58,10 +55,11 @@ from common import (  # noqa: E402
     DATASETS,
     NORMALIZATION,
     RESULTS,
-    commit_id,
+    finished_runs,
     load_runs,
     make_eval_env,
     normalise,
+    recorded_run,
     save_runs,
     window_diagnostics,
 )
@@ -81,6 +79,7 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "drdt3_hidden": ("DRDT3", {}, {"refiner_condition": "coarse_hidden"}),
     "drdt3_fp32": ("DRDT3", {"precision": "fp32"}, {}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
+    "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
 PEERS = ("d3rlpy_dt", "d3rlpy_iql")
 RETURN_CONDITIONED = (*VARIANTS, "d3rlpy_dt")
@@ -89,6 +88,7 @@ LABELS = {
     "drdt3_state": "DRDT3, refiner sees the state", "drdt3_hidden": "DRDT3, refiner sees DT3's hidden state",
     "drdt3_fp32": "DRDT3 in fp32", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
+    "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
 }
 
 _HM, _HMR, _HME = "hopper-medium", "hopper-medium-replay", "hopper-medium-expert"
@@ -97,6 +97,8 @@ GRIDS: dict[str, dict] = {
     "smoke": dict(steps=40, eval_every=20, runs=[(a, _HM, 0) for a in ("drdt3", "drdt3_state", "bc")]),
     "heads": dict(steps=5000, eval_every=2500, runs=[
         (algo, _HM, seed) for seed in (0, 1) for algo in ("dt3_h1", "dt3_h2", "dt3_h4", "dt3_h8")]),
+    # the same-seed fp32 twin of the heads grid's bf16 dt3_h4 run (same budget, data, seed, evaluation)
+    "precision": dict(steps=5000, eval_every=2500, runs=[("dt3_h4_fp32", _HM, 0)]),
     "main": dict(steps=20_000, eval_every=2000, runs=[
         # priority order: seed 0 on hopper-medium (the models, the options that may explain the gap, the
         # cheap baselines), then the other datasets' seed 0, then seeds 1-2, then d3rlpy's DT
@@ -234,19 +236,10 @@ def run_peer(spec: dict) -> dict:
 
 
 def run_one(spec: dict) -> dict:
-    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    commit = commit_id()
-    load_before = os.getloadavg()
-    t0 = time.perf_counter()
-    try:
-        if spec["algo"] in VARIANTS:
-            body = run_ours(spec)
-        elif spec["algo"] == "bc":
-            body = run_bc(spec)
-        else:
-            body = run_peer(spec)
-    except Exception:  # a failed run is recorded, not lost
-        return {**spec, "started_at": started, "error": traceback.format_exc()[-4000:]}
+    run = run_ours if spec["algo"] in VARIANTS else run_bc if spec["algo"] == "bc" else run_peer
+    body, record = recorded_run(spec, run)
+    if body is None:
+        return record
     for point in body["curve"]:
         point.setdefault("normalized_mean", float(normalise(point["returns"]).mean()))
     for point in body.get("target_sweep", []):
@@ -257,13 +250,7 @@ def run_one(spec: dict) -> dict:
     last = normalise(body["returns"])
     best = max(body["curve"], key=lambda p: p["normalized_mean"])
     return {
-        **spec,
-        "budget": {"steps": spec["steps"], "batch_size": spec["batch_size"]},
-        "commit": commit,
-        "started_at": started,
-        "wall_s": time.perf_counter() - t0,
-        "loadavg_before": load_before,
-        "loadavg_after": os.getloadavg(),
+        **record,
         "mean_return": float(np.mean(body["returns"])),
         "normalized_mean": float(last.mean()),  # the LAST checkpoint's score
         "normalized_std": float(last.std()),
@@ -381,12 +368,8 @@ def _plots(sel: list[dict], grid: str, datasets: list[str], algos: list[str]) ->
             ax.plot(steps, mean, marker="o", ms=3, label=f"{LABELS.get(algo, algo)} ({len(ys)} seed{'s' * (len(ys) > 1)})")
             if len(ys) > 1:
                 ax.fill_between(steps, ys.min(axis=0), ys.max(axis=0), alpha=0.15)
-        ax.set(xlabel="gradient steps (batch 256)", ylabel="D4RL-normalised return", title=f"{ds}: mean, band = min-max over seeds")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(RESULTS / f"study_{grid}_{ds}_curves.png", dpi=110)
-        plt.close(fig)
+        _save_plot(plt, fig, ax, RESULTS / f"study_{grid}_{ds}_curves.png", xlabel="gradient steps (batch 256)",
+                   ylabel="D4RL-normalised return", title=f"{ds}: mean, band = min-max over seeds")
         sweeps = [r for r in sel if r["dataset"] == ds and r.get("target_sweep")]
         if sweeps:
             fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -396,12 +379,18 @@ def _plots(sel: list[dict], grid: str, datasets: list[str], algos: list[str]) ->
                 ax.plot(asked, got, marker="o", label=LABELS.get(r["algo"], r["algo"]))
             lim = max(max(p["target"] for r in sweeps for p in r["target_sweep"]), 1.0)
             ax.plot([0, lim], [0, lim], "k:", lw=1, label="returned = asked")
-            ax.set(xlabel="target return asked", ylabel="mean return (10 episodes)", title=f"{ds}: target-return sweep")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
-            fig.tight_layout()
-            fig.savefig(RESULTS / f"study_{grid}_{ds}_target_sweep.png", dpi=110)
-            plt.close(fig)
+            _save_plot(plt, fig, ax, RESULTS / f"study_{grid}_{ds}_target_sweep.png", xlabel="target return asked",
+                       ylabel="mean return (10 episodes)", title=f"{ds}: target-return sweep")
+
+
+def _save_plot(plt, fig, ax, path: Path, **labels: str) -> None:
+    """Label, grid and legend ``ax``, then write ``fig`` to ``path`` and close it."""
+    ax.set(**labels)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def git_commit(message: str) -> None:
@@ -449,25 +438,19 @@ def main() -> None:
     ]
     done = {key(r) for r in load_runs(args.out) if "error" not in r}
     specs = [s for s in specs if key(s) not in done]
-    print(f"{len(specs)} runs to do, {args.jobs} at a time", flush=True)
-    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
-        pending = {pool.submit(run_one, s) for s in specs}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                rec = fut.result()
-                runs = append_run(args.out, rec)
-                write_report(runs, args.grid)
-                name = f"{rec['algo']} {rec['dataset']} seed {rec['seed']}"
-                if "error" in rec:
-                    print(f"FAILED {name}:\n{rec['error']}", flush=True)
-                    continue
-                print(f"{time.strftime('%H:%M:%S')} DONE {name}: last {rec['normalized_mean']:.1f}, best "
-                      f"{rec['best_normalized_mean']:.1f} at {rec['best_step']} (train {rec['train_s'] / 60:.0f} min)",
-                      flush=True)
-                if args.commit:
-                    git_commit(f"benchmarks: study {args.grid}: {name} (last {rec['normalized_mean']:.1f}, "
-                               f"best {rec['best_normalized_mean']:.1f})")
+    for rec in finished_runs(run_one, specs, args.jobs):
+        runs = append_run(args.out, rec)
+        write_report(runs, args.grid)
+        name = f"{rec['algo']} {rec['dataset']} seed {rec['seed']}"
+        if "error" in rec:
+            print(f"FAILED {name}:\n{rec['error']}", flush=True)
+            continue
+        print(f"{time.strftime('%H:%M:%S')} DONE {name}: last {rec['normalized_mean']:.1f}, best "
+              f"{rec['best_normalized_mean']:.1f} at {rec['best_step']} (train {rec['train_s'] / 60:.0f} min)",
+              flush=True)
+        if args.commit:
+            git_commit(f"benchmarks: study {args.grid}: {name} (last {rec['normalized_mean']:.1f}, "
+                       f"best {rec['best_normalized_mean']:.1f})")
 
 
 if __name__ == "__main__":
