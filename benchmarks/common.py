@@ -1,10 +1,15 @@
 """What the score benchmarks (``scores.py``, ``study.py``) share: the datasets, the evaluation env, the
-D4RL normalisation, the sb3_drdt3 window diagnostics, the JSON result store and the commit id."""
+D4RL normalisation, the sb3_drdt3 window diagnostics, the JSON result store, the commit id and the
+header of every run's record."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
+import time
+import traceback
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -96,3 +101,45 @@ def commit_id() -> str:
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def recorded_run(spec: dict, run: Callable[[dict], dict]) -> tuple[dict | None, dict]:
+    """``run(spec)``, timed, with the header every stored run carries.
+
+    :return: ``(body, header)``: ``run``'s result and ``{**spec, budget, commit, started_at, wall_s,
+        loadavg_before, loadavg_after}``; when ``run`` raises, ``(None, {**spec, started_at, error})``
+        (a failed run is recorded, not lost).
+    """
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    commit = commit_id()  # at the start: the code this process imports now
+    load_before = os.getloadavg()
+    t0 = time.perf_counter()
+    try:
+        body = run(spec)
+    except Exception:  # a failed run is recorded, not lost
+        return None, {**spec, "started_at": started, "error": traceback.format_exc()[-4000:]}
+    wall_s = time.perf_counter() - t0
+    return body, {
+        **spec,
+        "budget": {"steps": spec["steps"], "batch_size": spec["batch_size"]},
+        "commit": commit,
+        "started_at": started,
+        "wall_s": wall_s,
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg(),
+    }
+
+
+def finished_runs(run_one: Callable[[dict], dict], specs: list[dict], jobs: int) -> Iterator[dict]:
+    """The records of ``run_one(spec)`` for every spec, run ``jobs`` at a time in spawned processes,
+    in the order they finish."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from multiprocessing import get_context
+
+    print(f"{len(specs)} runs to do, {jobs} at a time", flush=True)
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
+        pending = {pool.submit(run_one, s) for s in specs}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                yield fut.result()

@@ -37,9 +37,6 @@ import argparse
 import os
 import sys
 import time
-import traceback
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from multiprocessing import get_context
 from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -53,10 +50,11 @@ from common import (  # noqa: E402
     DATASETS,
     ENV_ID,
     RESULTS,
-    commit_id,
+    finished_runs,
     load_runs,
     make_eval_env,
     normalise,
+    recorded_run,
     save_runs,
     window_diagnostics,
 )
@@ -173,29 +171,13 @@ def run_bc(spec: dict) -> dict:
 
 # ---------------------------------------------------------------------------------------- driver
 def run_one(spec: dict) -> dict:
-    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    commit = commit_id()  # at the start: the code this process imports now
-    load_before = os.getloadavg()
-    t0 = time.perf_counter()
-    try:
-        if spec["algo"] in OURS:
-            body = run_ours(spec)
-        elif spec["algo"] == "bc":
-            body = run_bc(spec)
-        else:
-            body = run_d3rlpy(spec)
-    except Exception:  # a failed run is recorded, not lost
-        return {**spec, "started_at": started, "error": traceback.format_exc()[-4000:]}
-    wall_s = time.perf_counter() - t0
+    run = run_ours if spec["algo"] in OURS else run_bc if spec["algo"] == "bc" else run_d3rlpy
+    body, record = recorded_run(spec, run)
+    if body is None:
+        return record
     norm = normalise(body["returns"])
     return {
-        **spec,
-        "budget": {"steps": spec["steps"], "batch_size": spec["batch_size"]},
-        "commit": commit,
-        "started_at": started,
-        "wall_s": wall_s,
-        "loadavg_before": load_before,
-        "loadavg_after": os.getloadavg(),
+        **record,
         "mean_return": float(np.mean(body["returns"])),
         "std_return": float(np.std(body["returns"])),
         "normalized_mean": float(norm.mean()),
@@ -245,22 +227,16 @@ def main() -> None:
     done = {key(r) for r in runs if "error" not in r}
     if not args.rerun:
         specs = [s for s in specs if key(s) not in done]
-    print(f"{len(specs)} runs to do, {args.jobs} at a time", flush=True)
-    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
-        pending = {pool.submit(run_one, s) for s in specs}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                rec = fut.result()
-                runs = [r for r in load_runs(args.out) if key(r) != key(rec)] + [rec]
-                save_runs(args.out, runs)
-                write_table(runs, md_path)
-                if "error" in rec:
-                    print(f"FAILED {rec['algo']} {rec['dataset']} seed {rec['seed']}:\n{rec['error']}", flush=True)
-                else:
-                    print(f"{time.strftime('%H:%M:%S')} {rec['algo']:>13} {rec['dataset']:<22} seed {rec['seed']}: "
-                          f"norm {rec['normalized_mean']:6.1f} ± {rec['normalized_std']:5.1f} "
-                          f"(train {rec['train_s']:.0f}s, eval {rec['eval_s']:.0f}s)", flush=True)
+    for rec in finished_runs(run_one, specs, args.jobs):
+        runs = [r for r in load_runs(args.out) if key(r) != key(rec)] + [rec]
+        save_runs(args.out, runs)
+        write_table(runs, md_path)
+        if "error" in rec:
+            print(f"FAILED {rec['algo']} {rec['dataset']} seed {rec['seed']}:\n{rec['error']}", flush=True)
+        else:
+            print(f"{time.strftime('%H:%M:%S')} {rec['algo']:>13} {rec['dataset']:<22} seed {rec['seed']}: "
+                  f"norm {rec['normalized_mean']:6.1f} ± {rec['normalized_std']:5.1f} "
+                  f"(train {rec['train_s']:.0f}s, eval {rec['eval_s']:.0f}s)", flush=True)
 
 
 if __name__ == "__main__":
