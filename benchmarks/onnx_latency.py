@@ -1,6 +1,7 @@
 """onnxruntime predict latency per env step (1 and 16 envs), next to torch eager predict of the same model.
 
-Both sides run the same loop as ``benchmarks/speed.py``'s ``predict_loop``: ``predict`` with explicit
+Both sides run the same loop, :func:`predict_loop` (``benchmarks/speed.py`` imports it, with
+:func:`time_loop` and :func:`rollout_inputs`, for its torch rows): ``predict`` with explicit
 rewards, deterministic, warm, rolling a real context (``episode_start`` only on the first call), on
 real observation sequences. The ONNX side is :class:`sb3_drdt3.export.OnnxSeqPolicy` (numpy +
 onnxruntime, ``threads`` intra-op threads) on the graph :func:`sb3_drdt3.export.export_onnx` writes
@@ -155,22 +156,25 @@ def _dataset() -> tuple[Any, str]:
     return _random_hopper_episodes(), "30 random-action Hopper-v5 episodes"
 
 
-def _rollouts_from(model: Any, n_envs: Sequence[int], n_steps: int) -> dict[int, tuple]:
-    """Real observation sequences: env i follows dataset episode i (of at least n_steps + 1 steps)."""
-    buffer = model.setup_dataset()
+def rollout_inputs(buffer: Any, n_envs: int, n_steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Real observations and rewards: env i follows the buffer's i-th episode of at least
+    ``n_steps + 1`` steps from its start (obs (n_steps, n_envs, obs_dim), rewards (n_steps, n_envs))."""
+    obs = np.zeros((n_steps, n_envs, buffer.obs_dim), dtype=np.float32)
+    rew = np.zeros((n_steps, n_envs), dtype=np.float32)
     long = np.flatnonzero(buffer.episode_lengths >= n_steps + 1)
-    if len(long) == 0:
+    for i in range(n_envs):
+        start = buffer.episode_starts[long[i % len(long)]]
+        obs[:, i] = buffer.observations[start : start + n_steps]
+        rew[:, i] = buffer.rewards[start : start + n_steps]
+    return obs, rew
+
+
+def _rollouts_from(model: Any, n_envs: Sequence[int], n_steps: int) -> dict[int, tuple]:
+    """Real observation sequences (:func:`rollout_inputs`), synthetic ones when no episode is long enough."""
+    buffer = model.setup_dataset()
+    if not np.any(buffer.episode_lengths >= n_steps + 1):
         return synthetic_rollouts(model, n_envs, n_steps)
-    out = {}
-    for n in n_envs:
-        obs = np.zeros((n_steps, n, buffer.obs_dim), dtype=np.float32)
-        rew = np.zeros((n_steps, n), dtype=np.float32)
-        for i in range(n):
-            start = buffer.episode_starts[long[i % len(long)]]
-            obs[:, i] = buffer.observations[start : start + n_steps]
-            rew[:, i] = buffer.rewards[start : start + n_steps]
-        out[n] = (obs, rew)
-    return out
+    return {n: rollout_inputs(buffer, n, n_steps) for n in n_envs}
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:

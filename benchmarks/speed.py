@@ -41,6 +41,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+
+# The predict loop, its timing and the rollouts are onnx_latency's, so both sides time the same loop.
+from onnx_latency import predict_loop, rollout_inputs, time_loop  # noqa: E402
+
 RESULTS = ROOT / "results"
 PEER_PYTHON = ROOT / "peers" / ".venv-d3rlpy" / "bin" / "python"
 DATASET = "d4rl-local/hopper/medium-v0"
@@ -100,41 +105,9 @@ def time_sample(model, buffer, iters: int) -> float:
     return (time.perf_counter() - t0) / iters
 
 
-def rollout_inputs(buffer, n_envs: int, n_steps: int):
-    """Real observations and rewards: env i follows dataset episode i from its start."""
-    obs = np.zeros((n_steps, n_envs, buffer.obs_dim), dtype=np.float32)
-    rew = np.zeros((n_steps, n_envs), dtype=np.float32)
-    long = np.flatnonzero(buffer.episode_lengths >= n_steps + 1)
-    for i in range(n_envs):
-        start = buffer.episode_starts[long[i % len(long)]]
-        obs[:, i] = buffer.observations[start : start + n_steps]
-        rew[:, i] = buffer.rewards[start : start + n_steps]
-    return obs, rew
-
-
-def predict_loop(model, obs, rew) -> None:
-    state = None
-    n_envs = obs.shape[1]
-    starts = np.ones(n_envs, dtype=bool)
-    not_start = np.zeros(n_envs, dtype=bool)
-    for t in range(len(obs)):
-        rewards = rew[t - 1] if t > 0 else np.zeros(n_envs, dtype=np.float32)
-        _, state = model.predict(obs[t], state, starts if t == 0 else not_start, deterministic=True, rewards=rewards)
-
-
 def time_predict(model, buffer, n_envs: int, n_steps: int, repeats: int) -> dict:
-    obs, rew = rollout_inputs(buffer, n_envs, n_steps)
-    predict_loop(model, obs[:20], rew[:20])  # warm
-    per_call, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        predict_loop(model, obs, rew)
-        per_call.append((time.perf_counter() - t0) / n_steps)
-        cpu.append((time.process_time() - c0) / n_steps)
-    best = float(np.min(per_call))
-    return {"ms_per_call": 1000 * best, "ms_per_env_step": 1000 * best / n_envs,
-            "cpu_ms_per_call": 1000 * float(np.min(cpu)),
-            "all_ms_per_call": [1000 * x for x in per_call], "calls": n_steps}
+    """Best of ``repeats`` passes of ``predict_loop`` on ``n_envs`` real rollouts (onnx_latency's ``time_loop``)."""
+    return time_loop(model, *rollout_inputs(buffer, n_envs, n_steps), repeats)
 
 
 def profile(fn, top: int = 14) -> list[dict]:
@@ -263,7 +236,6 @@ def main() -> None:
                                              "cpu_ms_per_call": min(peer_cpu)}}
     result["predict"] = predict
     if not args.no_onnx:
-        sys.path.insert(0, str(ROOT))
         from onnx_latency import time_onnx_predict
 
         for name, model in models[args.batch_sizes[0]].items():
