@@ -212,7 +212,8 @@ class DRDT3(BaseAlgorithm):
         # Whether the target return follows the paper's rule (applied, again, by every setup_dataset),
         # and whether the policy's buffer holds a target yet (chosen, or by the rule).
         self._target_return_rule = target_return is None
-        self._target_return_applied = False
+        if target_return is not None:  # (unset: the property infers it, also for zips saved without it)
+            self._target_return_applied = True
         if env is None and dataset is not None:
             self._buffer = self._load_dataset(dataset)
             env = self._buffer.make_env(eval_env=True)
@@ -301,6 +302,7 @@ class DRDT3(BaseAlgorithm):
             attrs["refiner_type"] = attrs.pop("refiner")
         if "target_return" in attrs:  # a float synced into the policy's buffer (which the zip's weights hold)
             attrs["_target_return_rule"] = attrs.pop("target_return") is None
+            attrs["_target_return_applied"] = not attrs["_target_return_rule"]
 
     def _default_max_timestep(self) -> int:
         """Timestep-embedding size: the dataset's longest episode, else the env's time limit, else 1000."""
