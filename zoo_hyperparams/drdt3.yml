@@ -38,7 +38,7 @@ Hopper-v5: &mujoco
   warmup_steps: 10000
   weight_decay: 1.0e-4
   max_grad_norm: 0.25
-  # bf16 autocast trains 1.2-1.5x faster on AMX CPUs (and on GPUs); fp32 is the library default
+  # bf16 autocast trained 1.2-1.8x faster per step on an AMX CPU (benchmarks/results/train_speed.md; GPUs untested); fp32 is the library default
   # (README, Usage). A machine without fast bf16 warns and uses fp32.
   precision: fp32
   policy_kwargs:
