@@ -150,6 +150,44 @@ def test_overwrite_replaces_only_a_complete_dataset(minari_tmp):
         build("test/ow/x-v0")
 
 
+def failing_renames(monkeypatch: pytest.MonkeyPatch, fail_calls: set[int]) -> list[tuple[str, str]]:
+    """Make the calls number ``fail_calls`` (1-based, counted from now) of ``os.rename`` raise
+    OSError; return the list of the ``(src, dst)`` of every call."""
+    real = os.rename
+    calls: list[tuple[str, str]] = []
+
+    def rename(src, dst, *args, **kwargs):
+        calls.append((str(src), str(dst)))
+        if len(calls) in fail_calls:
+            raise OSError(f"rename #{len(calls)} failed (test)")
+        return real(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(minari_helpers.os, "rename", rename)
+    return calls
+
+
+def test_overwrite_whose_move_in_fails_puts_the_old_dataset_back(minari_tmp):
+    build("test/ow/y-v0", n_steps=60)
+    with pytest.MonkeyPatch.context() as patch, pytest.raises(OSError, match="rename #2 failed"):
+        calls = failing_renames(patch, {2})  # 1: old dataset aside; 2: new one in (fails); 3: old one back
+        build("test/ow/y-v0", n_steps=80, overwrite=True)
+    assert listed() == ["test/ow/y-v0"]
+    assert_complete("test/ow/y-v0", 60)  # the old dataset, in its place
+    assert len(calls) == 3 and calls[2] == calls[0][::-1]
+    assert not (minari_tmp / minari_helpers.STAGING_DIR).exists()
+
+    # Putting it back fails too: the error names where the old dataset is, and that folder is kept.
+    with pytest.MonkeyPatch.context() as patch, pytest.raises(DatasetError, match="putting the old one back") as error:
+        failing_renames(patch, {2, 3})
+        build("test/ow/y-v0", n_steps=80, overwrite=True)
+    aside = Path(str(error.value).split("the old dataset is at ")[1].split("'")[1])
+    assert (aside / "data" / "metadata.json").is_file() and str(minari_tmp / "test/ow/y-v0") in str(error.value)
+    os.rename(aside, minari_tmp / "test/ow/y-v0")  # the fix the message names
+    assert_complete("test/ow/y-v0", 60)
+    build("test/ow/y-v0", n_steps=80, overwrite=True)
+    assert_complete("test/ow/y-v0", 80)
+
+
 def _build_forever() -> None:
     """Child process: build datasets with fresh ids until killed."""
     try:

@@ -209,9 +209,11 @@ def build_staged(dataset_id: str, build: Callable[[], Any], overwrite: bool = Fa
     (episodes, metadata, reference scores) lands there. Once ``build`` returns, the complete
     dataset folder is renamed into the store (atomic on one file system): an interrupted or failing
     build leaves nothing listed, and the same id can be built again without ``overwrite``. With
-    ``overwrite`` an existing dataset is replaced only then. Folders of killed builds are deleted
-    by the next build. Changing the environment variable is process-wide: do not use Minari from
-    other threads during a build (builds themselves are serialised).
+    ``overwrite`` an existing dataset is replaced only then: it is moved aside, the new one is moved
+    in, and the old one is deleted only after that; if moving the new one in fails, the old one is
+    moved back (and the error raised). Folders of killed builds are deleted by the next build.
+    Changing the environment variable is process-wide: do not use Minari from other threads during
+    a build (builds themselves are serialised).
 
     :param dataset_id: the id ``build`` writes.
     :param build: writes the dataset through Minari's API, using ``dataset_id``.
@@ -225,6 +227,7 @@ def build_staged(dataset_id: str, build: Callable[[], Any], overwrite: bool = Fa
         _remove_stale_staging(staging)
         stage = staging / f"{os.getpid()}-{uuid.uuid4().hex[:12]}"
         stage.mkdir(parents=True)
+        keep_stage = False  # True only when the stage holds an old dataset that could not be put back
         try:
             previous = os.environ.get("MINARI_DATASETS_PATH")
             os.environ["MINARI_DATASETS_PATH"] = str(stage)
@@ -249,10 +252,29 @@ def build_staged(dataset_id: str, build: Callable[[], Any], overwrite: bool = Fa
                         f"A Minari dataset {dataset_id!r} appeared in {str(root)!r} while this one was built. "
                         "Pick another id, or pass overwrite=True."
                     )
-                os.rename(final, stage / "replaced")
-            os.rename(built, final)
+                # The old dataset goes aside into the stage and is deleted with it only once the new one
+                # is in place; if moving the new one in fails, the old one is put back.
+                aside = stage / "replaced"
+                os.rename(final, aside)
+                try:
+                    os.rename(built, final)
+                except BaseException as error:
+                    try:
+                        os.rename(aside, final)
+                    except OSError as restore_error:
+                        keep_stage = True
+                        raise DatasetError(
+                            f"Replacing the Minari dataset {dataset_id!r} failed ({type(error).__name__}: "
+                            f"{error}) and putting the old one back failed too ({restore_error}): the old "
+                            f"dataset is at {str(aside)!r}. Move that folder back to {str(final)!r} by hand "
+                            "before the next dataset build (which deletes the folders of ended builds)."
+                        ) from error
+                    raise
+            else:
+                os.rename(built, final)
         finally:
-            shutil.rmtree(stage, ignore_errors=True)
+            if not keep_stage:
+                shutil.rmtree(stage, ignore_errors=True)
             with contextlib.suppress(OSError):
                 staging.rmdir()  # only when empty
     return open_minari(final / "data", dataset_id)
