@@ -115,6 +115,15 @@ def drdt3_onnx(drdt3: DRDT3, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
+def stochastic_onnx(drdt3: DRDT3, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The stochastic graph of ``drdt3`` saved and loaded again."""
+    folder = tmp_path_factory.mktemp("stochastic")
+    drdt3.save(folder / "model.zip")
+    loaded = DRDT3.load(folder / "model.zip", device="cpu")
+    return export_onnx(loaded, folder / "stochastic.onnx", deterministic=False)
+
+
+@pytest.fixture(scope="module")
 def dt_dict() -> DT:
     model = DT("MultiInputSeqPolicy", hopper_goal(), dataset=random_episodes(hopper_goal, 10, 25), policy_kwargs=TINY,
                **TRAIN)
@@ -271,13 +280,11 @@ def random_windows(model, batch: int, seed: int) -> dict[str, np.ndarray]:
 
 
 def test_saved_loaded_model_exports_the_same_graph_and_stochastic_noise_input(
-    drdt3: DRDT3, drdt3_onnx: Path, tmp_path: Path
+    drdt3: DRDT3, drdt3_onnx: Path, stochastic_onnx: Path
 ) -> None:
     """save -> load -> export (stochastic): with zero noise the outputs are the original model's
     deterministic graph's; with the draws the torch sampler makes under a seed, they are its actions."""
-    drdt3.save(tmp_path / "model.zip")
-    loaded = DRDT3.load(tmp_path / "model.zip", device="cpu")
-    path = export_onnx(loaded, tmp_path / "stochastic.onnx", deterministic=False)
+    path = stochastic_onnx
     stochastic = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     deterministic = ort.InferenceSession(str(drdt3_onnx), providers=["CPUExecutionProvider"])
     assert [i.name for i in stochastic.get_inputs()] == [*INPUT_NAMES, "noise"]
@@ -308,6 +315,23 @@ def test_saved_loaded_model_exports_the_same_graph_and_stochastic_noise_input(
     assert np.abs(draws[0] - draws[1]).max() > 1e-3 and np.all(np.abs(np.array(draws)) <= 3.0)
     again = OnnxSeqPolicy(path, num_threads=1, seed=0).predict(obs, None, None, deterministic=False)[0]
     np.testing.assert_array_equal(again, draws[0])  # seeded
+
+
+def test_predict_defaults_to_the_graphs_own_mode(drdt3: DRDT3, drdt3_onnx: Path, stochastic_onnx: Path) -> None:
+    """A plain ``predict(obs)`` acts deterministically with a deterministic graph and stochastically
+    with a stochastic one; an explicit ``deterministic=True`` on a stochastic graph is the mean path."""
+    obs = np.random.default_rng(2).normal(0, 0.1, (3, 4))
+    expected = drdt3.predict(obs, None, np.ones(3, bool), deterministic=True)[0]
+    got, state = OnnxSeqPolicy(drdt3_onnx, num_threads=1).predict(obs)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=ATOL)
+    assert state.lengths.tolist() == [1, 1, 1]
+
+    default = OnnxSeqPolicy(stochastic_onnx, num_threads=1, seed=5).predict(obs)[0]
+    explicit = OnnxSeqPolicy(stochastic_onnx, num_threads=1, seed=5).predict(obs, deterministic=False)[0]
+    np.testing.assert_array_equal(default, explicit)  # the same seeded draws
+    assert np.abs(default - expected).max() > 1e-3
+    mean_path = OnnxSeqPolicy(stochastic_onnx, num_threads=1, seed=5).predict(obs, deterministic=True)[0]
+    np.testing.assert_allclose(mean_path, expected, rtol=0, atol=ATOL)
 
 
 # ---------------------------------------------------------------------- torch-free runtime

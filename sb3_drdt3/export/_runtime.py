@@ -148,7 +148,8 @@ class OnnxSeqPolicy:
     :param num_threads: onnxruntime's intra-op threads (``None``: onnxruntime's default, all cores;
         1 is usually fastest for a few envs).
     :param providers: onnxruntime execution providers (default ``["CPUExecutionProvider"]``).
-    :param seed: seed of the noise of stochastic actions (``deterministic=False`` with a stochastic graph).
+    :param seed: seed of the noise of stochastic actions (a stochastic graph's ``predict``, unless
+        ``deterministic=True``).
 
     Attributes: ``metadata`` (the file's JSON metadata), ``context_len`` (K), ``obs_dim``, ``act_dim``,
     ``action_shape``, ``action_low``/``action_high`` (flat), ``target_return`` (settable; applies
@@ -319,7 +320,7 @@ class OnnxSeqPolicy:
         observation: np.ndarray | dict[str, np.ndarray],
         state: tuple[np.ndarray, ...] | None = None,
         episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
+        deterministic: bool | None = None,
         rewards: np.ndarray | None = None,
     ) -> tuple[np.ndarray, OnnxContext]:
         """Act in ``n_envs`` episodes and return the updated context (SB3's recurrent protocol,
@@ -328,8 +329,10 @@ class OnnxSeqPolicy:
         :param observation: ``(n_envs, *obs_shape)`` (or one unbatched observation), or a dict of those.
         :param state: the context returned by the previous call, ``None`` at the start.
         :param episode_start: ``(n_envs,)`` True where a new episode starts (the context row is reset).
-        :param deterministic: the diffusion chain's mean path. A deterministic graph (the default
-            export) of a model with a refiner needs ``deterministic=True``.
+        :param deterministic: True: the diffusion chain's mean path (zero noise in a stochastic
+            graph). False: standard-normal noise, drawn with ``seed``; a deterministic graph (the
+            default export) of a model with a refiner takes none and raises. ``None`` (default): the
+            graph's own mode, deterministic for a deterministic graph, stochastic for a stochastic one.
         :param rewards: ``(n_envs,)`` rewards returned with ``observation`` (the previous step's); by
             default read from observations tagged by :class:`sb3_drdt3.wrappers.VecRewardFeedback`.
         :return: actions ``(n_envs, *action_shape)`` float32 in the env's bounds, and the new context.
@@ -353,6 +356,8 @@ class OnnxSeqPolicy:
         if episode_start.shape[0] != n_envs:
             raise ValueError(f"episode_start has {episode_start.shape[0]} entries for {n_envs} envs.")
         context = self.advance_context(context, obs, episode_start, rewards)
+        if deterministic is None:
+            deterministic = not self.stochastic_graph
         action, scaled = self.act(context, deterministic)
         context.actions[:, -1] = scaled
         actions = action.reshape((-1, *self.action_shape))
