@@ -12,7 +12,13 @@ member, the members SB3 needs) and every pickled entry of its ``data`` member is
 it rebuilds only the types DRDT3 itself saves (gymnasium spaces, SB3's and rl-zoo's schedule
 classes, numpy arrays, scalars, dtypes and random generators, this package's policy and tagged
 observation classes, deques, paths and builtin containers) and refuses every other global with an
-:class:`UnsafeModelError` naming it. The decoded entries are handed to SB3's own ``load`` as
+:class:`UnsafeModelError` naming it. The pickle ``BUILD`` opcode (which sets an object's state through
+its ``__setstate__``, or its ``__dict__`` and slots) is allowed only on instances of the data
+containers these files hold: numpy arrays (and the tagged observations), dtypes and random
+generators, gymnasium spaces, the schedule classes, ``OrderedDict`` (a ``state_dict``'s
+``_metadata``) and the tagged observation dict. Anything else (a class, whose attributes ``BUILD``
+would set process-wide; a path, whose slots it would make disagree; a policy, optimizer or tensor)
+is refused with an :class:`UnsafeModelError`. The decoded entries are handed to SB3's own ``load`` as
 ``custom_objects``, so SB3 never runs its cloudpickle on them; SB3 already loads the ``.pth``
 members with ``weights_only=True``. ``trusted=True`` skips the allow-list (SB3's full unpickling)
 for a file whose origin the user trusts.
@@ -106,6 +112,19 @@ _ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset(
 _SPACE_MODULES = ("gymnasium.spaces",)
 _OPTIMIZER_MODULES = ("torch.optim",)
 
+# Exact classes (module, qualified name) whose instances the pickle BUILD opcode may set state on,
+# besides numpy's arrays, dtypes and random generators and gymnasium's spaces (see _may_build).
+_BUILD_CLASSES: frozenset[tuple[str, str]] = frozenset(
+    {
+        ("collections", "OrderedDict"),  # a state_dict's ``_metadata``
+        ("stable_baselines3.common.utils", "FloatSchedule"),
+        ("stable_baselines3.common.utils", "LinearSchedule"),
+        ("stable_baselines3.common.utils", "ConstantSchedule"),
+        ("rl_zoo3.utils", "SimpleLinearSchedule"),
+        ("sb3_drdt3.wrappers", "RewardTaggedDict"),
+    }
+)
+
 
 class ModelFileError(ValueError):
     """A model file is truncated, corrupt or not a model zip; the message names the file and the fix."""
@@ -164,7 +183,25 @@ def _allowed_class(module: str, name: str) -> type | None:
     return None
 
 
-class SafeUnpickler(pickle.Unpickler):
+def _may_build(obj: Any) -> bool:
+    """Whether the pickle BUILD opcode may set the state of ``obj``: an instance (never a class) of
+    one of the data containers DRDT3's files hold (numpy checks the state its ``__setstate__`` gets)."""
+    if isinstance(obj, type):
+        return False
+    cls = type(obj)
+    if (cls.__module__, cls.__qualname__) in _BUILD_CLASSES:
+        return True
+    import numpy as np
+    from gymnasium import spaces
+
+    numpy_types = (np.ndarray, np.dtype, np.random.Generator, np.random.RandomState, np.random.BitGenerator,
+                   np.random.SeedSequence)
+    if isinstance(obj, numpy_types):
+        return True
+    return isinstance(obj, spaces.Space) and _within(cls.__module__, _SPACE_MODULES)
+
+
+class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one cannot screen BUILD
     """An unpickler that only rebuilds the types DRDT3 saves in a model's ``data``.
 
     Allowed: the exact globals of an internal allow-list (builtin containers, deque, OrderedDict,
@@ -172,7 +209,10 @@ class SafeUnpickler(pickle.Unpickler):
     ``LinearSchedule``, ``ConstantSchedule``, rl-zoo's ``SimpleLinearSchedule``, this package's
     tagged observations), gymnasium space classes, torch optimizer classes and
     :class:`~sb3_drdt3.policies.SeqPolicy` subclasses. Anything else (functions pickled by value,
-    ``os.system``, ``builtins.eval``, arbitrary classes...) raises :class:`UnsafeModelError`.
+    ``os.system``, ``builtins.eval``, arbitrary classes...) raises :class:`UnsafeModelError`, and so
+    does a ``BUILD`` (state set through ``__setstate__`` or ``__dict__``) on anything but the data
+    containers of :func:`_may_build` (arrays, dtypes, random generators, spaces, schedules,
+    ``OrderedDict``, tagged observations), e.g. on a class or a path.
 
     :param file: a binary file holding one pickle.
     :param what: what is being unpickled, for the error message (e.g. ``"'m.zip' entry 'lr_schedule'"``).
@@ -184,6 +224,31 @@ class SafeUnpickler(pickle.Unpickler):
         self.what = what
         self.key = key
 
+    dispatch = dict(pickle._Unpickler.dispatch)  # the opcodes, BUILD replaced below
+
+    def load_build(self) -> None:
+        """The BUILD opcode (``stack[-1]`` is the state, ``stack[-2]`` the object), screened by :func:`_may_build`."""
+        if len(self.stack) >= 2 and not _may_build(self.stack[-2]):
+            obj = self.stack[-2]
+            cls = obj if isinstance(obj, type) else type(obj)
+            named = f"`{cls.__module__}.{cls.__qualname__}`"
+            raise UnsafeModelError(
+                f"Refusing to load {self.what}: it sets the state (pickle BUILD) of "
+                f"{f'the class {named}' if isinstance(obj, type) else f'a {named} object'}, which "
+                "DRDT3's files only do for arrays, dtypes, random generators, spaces, schedules and "
+                "OrderedDicts; it could leave the object (or, for a class, every one of its uses) in a state "
+                "its code does not expect. If you trust the file's origin, load it with "
+                f"`DRDT3.load(path, trusted=True)`; or {self._replace_hint()}."
+            )
+        pickle._Unpickler.load_build(self)
+
+    dispatch[pickle.BUILD[0]] = load_build
+
+    def _replace_hint(self) -> str:
+        if self.key is not None:
+            return f"replace the entry with `DRDT3.load(path, custom_objects={{{self.key!r}: <value>}})`"
+        return "replace the entry with `custom_objects`"
+
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in _ALLOWED_GLOBALS:
             if module not in sys.modules:
@@ -192,11 +257,7 @@ class SafeUnpickler(pickle.Unpickler):
         obj = _allowed_class(module, name)
         if obj is not None:
             return obj
-        replace = (
-            f"replace the entry with `DRDT3.load(path, custom_objects={{{self.key!r}: <value>}})`"
-            if self.key is not None
-            else "replace the entry with `custom_objects`"
-        )
+        replace = self._replace_hint()
         raise UnsafeModelError(
             f"Refusing to load {self.what}: it asks for `{module}.{name}`, which is not among the "
             "types DRDT3 saves (gymnasium spaces, SB3 schedules, numpy arrays and generators, "

@@ -10,7 +10,9 @@ import base64
 import io
 import json
 import os
+import pathlib
 import pickle
+import re
 import signal
 import time
 import zipfile
@@ -152,6 +154,48 @@ def test_a_crafted_pickle_is_refused_naming_the_type_and_runs_nothing(model, tmp
     loaded = DRDT3.load(tmp_path / "evil.zip", custom_objects={"_last_obs": None})
     assert loaded._last_obs is None and not marker.exists()
     np.testing.assert_array_equal(actions(loaded), actions(model))
+
+
+class _PathWithState:
+    """Pickles as a ``PosixPath`` whose ``_str`` slot BUILD sets to another path than its parts."""
+
+    def __reduce__(self):
+        return (pathlib.PosixPath, ("data.npz",), (None, {"_str": "/elsewhere/other.npz"}))
+
+
+#: A pickle that pushes the class ``ConstantSchedule`` itself (an allowed global) and BUILDs it with
+#: a slot state: an unscreened BUILD does ``setattr(ConstantSchedule, "_built_by_pickle", 1)``.
+CLASS_BUILD = b"cstable_baselines3.common.utils\nConstantSchedule\n(N}S'_built_by_pickle'\nI1\nstb."
+
+
+def test_a_crafted_pickle_building_state_outside_the_data_containers_is_refused(model, tmp_path):
+    """The pickle BUILD opcode sets state only on the data containers the files hold; on a class
+    (process-wide attributes) or a path (slots that disagree with its parts) it is refused."""
+    from stable_baselines3.common.utils import ConstantSchedule
+
+    from sb3_drdt3.serialization import safe_loads
+
+    model.save(tmp_path / "good.zip")
+    try:
+        for key, payload, named in (
+            ("dataset", pickle.dumps(_PathWithState(), protocol=4), "PosixPath` object"),
+            ("lr_schedule", CLASS_BUILD, "the class `stable_baselines3.common.utils.ConstantSchedule`"),
+        ):
+            rewrite_data(tmp_path / "good.zip", tmp_path / "odd.zip", key, payload)
+            with pytest.raises(UnsafeModelError, match=rf"entry '{key}'.*BUILD.*{re.escape(named)}.*trusted=True"):
+                DRDT3.load(tmp_path / "odd.zip")
+        assert not hasattr(ConstantSchedule, "_built_by_pickle")
+    finally:
+        if "_built_by_pickle" in vars(ConstantSchedule):
+            del ConstantSchedule._built_by_pickle
+    # The containers the files do hold still get their state.
+    state = {"bounds": np.arange(3.0), "dtype": np.dtype("float32"), "rng": np.random.default_rng(3),
+             "schedule": ConstantSchedule(1e-3), "meta": OrderedDict(a=1)}
+    state["meta"]._metadata = {"": {"version": 1}}
+    loaded = safe_loads(pickle.dumps(state, protocol=4))
+    np.testing.assert_array_equal(loaded["bounds"], state["bounds"])
+    assert loaded["rng"].bit_generator.state == state["rng"].bit_generator.state
+    assert loaded["schedule"](0.5) == 1e-3 and loaded["meta"]._metadata == {"": {"version": 1}}
 
 
 def test_schedule_functions_need_the_opt_in(tmp_path):
