@@ -157,7 +157,7 @@ def run_ours(spec: dict) -> dict:
 
     th.set_num_threads(spec["threads"])
     cls_name, algo_kwargs, policy_kwargs = VARIANTS[spec["algo"]]
-    algo_kwargs = {"precision": spec["precision"], **algo_kwargs}
+    algo_kwargs = {"precision": spec["precision"], "compile": spec.get("compile", False), **algo_kwargs}
     cls = getattr(sb3_drdt3, cls_name)
     folder = run_dir(spec)
     folder.mkdir(parents=True, exist_ok=True)
@@ -415,6 +415,9 @@ def main() -> None:
     parser.add_argument("--learning-rate", type=float, default=3e-4)
     parser.add_argument("--context-len", type=int, default=6)
     parser.add_argument("--precision", choices=["fp32", "bf16"], default="bf16", help="sb3_drdt3's training path")
+    parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
+                        help="sb3_drdt3's compile=True (the training step and acting; runs recorded before "
+                             "session 4 were eager)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "scores.json")
@@ -432,7 +435,7 @@ def main() -> None:
         dict(study=args.grid, algo=algo, dataset=ds, seed=seed, steps=cfg["steps"], eval_every=cfg["eval_every"],
              batch_size=args.batch_size, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, eta=ETA,
              target_return=ETA * best[ds], learning_rate=args.learning_rate, warmup_steps=cfg["steps"] // 10,
-             context_len=args.context_len, precision=args.precision, threads=args.threads,
+             context_len=args.context_len, precision=args.precision, compile=args.compile, threads=args.threads,
              **({"n_heads": library_heads()} if algo == "d3rlpy_dt" else {}))  # d3rlpy's DT at our size
         for algo, ds, seed in cfg["runs"] if not args.only or algo in args.only
     ]

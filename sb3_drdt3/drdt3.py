@@ -572,7 +572,11 @@ class DRDT3(BaseAlgorithm):
         if not self.compile:
             return self.compute_losses
         if getattr(self, "_compiled_losses", None) is None:
-            self._compiled_losses = th.compile(self.compute_losses)
+            # On CPU, inductor's own per-element random numbers (dropout masks, diffusion noise) cost more
+            # than fusing saves; `fallback_random` draws them with torch's own kernels instead
+            # (benchmarks/README.md, "Training fast path"). On GPUs inductor's fused RNG is the fast one.
+            options = {"fallback_random": True} if self.device.type == "cpu" else None
+            self._compiled_losses = th.compile(self.compute_losses, options=options)
         return self._compiled_losses
 
     def compute_losses(

@@ -48,3 +48,20 @@ def test_eval_mode_and_zero_p_are_the_identity():
     for p in (1.0, 0.999995, -0.1):  # 0.999995 would round to dropping everything
         with pytest.raises(ValueError, match="dropout probability"):
             Dropout(p)
+
+
+def test_compiled_dropout_keeps_rate_scaling_and_gradient():
+    """Under torch.compile (CPU, fallback_random as DRDT3 compiles) the mask is drawn in the graph: same
+    drop rate, the same 1 / (1 - p) scaling, gradient = the mask scaled, fresh masks per call."""
+    p, n = 0.1, 200_003
+    drop = Dropout(p).train()
+    fn = torch.compile(lambda x: drop(x) * 2.0, options={"fallback_random": True})
+    torch.manual_seed(4)
+    x = (torch.rand(n) + 1.0).requires_grad_(True)
+    y = fn(x)
+    y.sum().backward()
+    dropped = y.detach() == 0
+    assert abs(dropped.float().mean().item() - p) < 5 * math.sqrt(p * (1 - p) / n) + 2**-16
+    torch.testing.assert_close(y.detach()[~dropped], 2.0 * x.detach()[~dropped] / (1 - p), rtol=1e-4, atol=0)
+    torch.testing.assert_close(x.grad, 2.0 * (~dropped).float() / (1 - p), rtol=1e-4, atol=0)
+    assert not torch.equal(fn(x.detach()) == 0, dropped)  # a new mask every call

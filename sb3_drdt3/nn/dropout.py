@@ -8,6 +8,12 @@ one of the ``round(p * 2**16)`` smallest values; the mask costs about 4x less. T
 therefore ``p`` rounded to a multiple of ``2**-16`` (0.1 -> 0.100006). Kept elements are scaled by
 ``1 / (1 - p)`` as in ``torch.nn.Dropout``, and the masks come from torch's default generator, so
 ``torch.manual_seed`` makes them reproducible. On other devices it is ``torch.nn.functional.dropout``.
+
+Under ``torch.compile`` on CPU the same rule is drawn out of place (:func:`traceable_dropout_mask`,
+32 random bits per two elements), so the graph does not break and inductor fuses the comparison and
+the scaling into their neighbours. DRDT3 compiles with inductor's ``fallback_random``, which keeps
+torch's own random kernels: inductor's per-element generator, and ``F.dropout``'s Bernoulli draw,
+cost more than the fusion saves on CPU (one-process A/B in ``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -27,6 +33,15 @@ def dropout_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Ten
     return (bits.view(torch.int16)[:n] >= threshold).view(shape)
 
 
+def traceable_dropout_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
+    """:func:`dropout_mask`'s rule with an out-of-place draw (``torch.randint``, int32 viewed as two
+    int16 lanes), which ``torch.compile`` traces into its graph. Same keep probability."""
+    n = shape.numel()
+    bits = torch.randint(-(2**31), 2**31 - 1, ((n + 1) // 2,), dtype=torch.int32, device=device)
+    threshold = -(_LEVELS // 2) + round(p * _LEVELS)
+    return (bits.view(torch.int16)[:n] >= threshold).view(shape)
+
+
 class Dropout(nn.Module):
     """Inverted dropout, ``(...) -> (...)``; see the module docstring for how the mask is drawn."""
 
@@ -39,10 +54,11 @@ class Dropout(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.p == 0.0:
             return x
-        if x.device.type != "cpu" or torch.compiler.is_compiling():
-            # (compiled: inductor draws the mask inside its fused kernel, cheaper than either mask)
+        if x.device.type != "cpu":
             return F.dropout(x, self.p, training=True)
         p_drop = round(self.p * _LEVELS) / _LEVELS  # the probability the mask really has
+        if torch.compiler.is_compiling():  # (inductor fuses the cast and the scaling: no scale tensor)
+            return x * traceable_dropout_mask(x.shape, self.p, x.device).to(x.dtype) * (1.0 / (1.0 - p_drop))
         # The mask becomes the scale tensor (0 or 1/(1-p)) in x's dtype first: a bool * float product
         # takes torch's slow mixed-dtype path, forward and backward (2.4x the cost of the whole layer).
         scale = dropout_mask(x.shape, self.p, x.device).to(x.dtype).mul_(1.0 / (1.0 - p_drop))
