@@ -629,7 +629,9 @@ class DRDT3(BaseAlgorithm):
             return None
         supported, why = bf16_support(self.device)
         if not supported:
-            warnings.warn(f"precision='bf16' is not supported here ({why}): training in fp32.", stacklevel=3)
+            if not self.__dict__.get("_precision_warned", False):  # (once per model, not per rebuild)
+                warnings.warn(f"precision='bf16' is not supported here ({why}): training in fp32.", stacklevel=3)
+                self._precision_warned = True
             return None
         return th.bfloat16
 
@@ -662,7 +664,8 @@ class DRDT3(BaseAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)
-        excluded = [*super()._excluded_save_params(), "_buffer", "_dataset_ready", "_compiled_losses", "_amp_dtype"]
+        excluded = [*super()._excluded_save_params(), "_buffer", "_dataset_ready", "_compiled_losses", "_amp_dtype",
+                    "_precision_warned"]
         if not isinstance(self.dataset, (str, Path)):
             excluded.append("dataset")  # never pickle a dataset object into the zip
         return excluded
@@ -720,7 +723,8 @@ class DRDT3(BaseAlgorithm):
         :param env: the env to evaluate on (optional); other arguments as in SB3's ``load``.
         :param trusted: also unpickle types outside the allow-list (SB3's full cloudpickle), for a
             file whose origin you trust, e.g. one saved with a schedule *function*.
-        :param kwargs: attributes to set on the loaded model (``dataset=...``, ``target_return=...``).
+        :param kwargs: attributes to set on the loaded model (``dataset=...``, ``target_return=...``;
+            ``target_return=None`` applies the paper's rule to the dataset at once, so it needs one).
         :raises ModelFileError: a truncated, corrupt or non-model file (a ``ValueError``; names the file).
         :raises UnsafeModelError: the file asks for a type outside the allow-list (names the type).
         """
@@ -738,6 +742,13 @@ class DRDT3(BaseAlgorithm):
         )
         if target is not _UNSET:
             model.target_return = target
+            if target is None:  # the paper's rule, applied now (else the saved target would act until learn)
+                if model.dataset is None and model._buffer is None:
+                    raise DatasetError(
+                        "target_return=None asks for the paper's rule (eta x the best return of the training "
+                        "data), which needs the dataset: pass dataset=... to DRDT3.load, or a number as target_return."
+                    )
+                model.setup_dataset()
         return model
 
 

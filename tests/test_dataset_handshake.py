@@ -99,6 +99,20 @@ def test_target_return_survives_save_and_load(tmp_path: Path):
     assert again.target_return == pytest.approx(max(float(np.sum(ep["rewards"])) for ep in toy_episodes()), rel=1e-6)
 
 
+def test_load_with_target_none_applies_the_rule_at_once(tmp_path: Path):
+    """load(target_return=None) replaces the saved target by the rule before any learn/setup_dataset,
+    so predict acts with the rule's target; without a dataset it says what to pass."""
+    model = make(target_return=4.25)
+    model.learn(2, log_interval=None)
+    model.save(tmp_path / "m.zip")
+    best = max(float(np.sum(ep["rewards"])) for ep in toy_episodes())
+    loaded = DRDT3.load(tmp_path / "m.zip", env=ToyEnv(), dataset=toy_episodes(), target_return=None)
+    assert loaded.target_return == pytest.approx(best, rel=1e-6)
+    assert float(loaded.policy.target_return) == pytest.approx(best, rel=1e-6)  # what predict starts from
+    with pytest.raises(DatasetError, match="target_return=None .* pass dataset="):
+        DRDT3.load(tmp_path / "m.zip", env=ToyEnv(), target_return=None)
+
+
 def _as_old_zip(path: Path, out: Path, target_return: float | None) -> None:
     """Rewrite a zip's data as models saved before setup_dataset / refiner_type wrote it."""
     with zipfile.ZipFile(path) as src:

@@ -97,11 +97,13 @@ def test_bf16_training_loss_stays_in_the_fp32_band():
 
 def test_unsupported_bf16_warns_and_trains_in_fp32(monkeypatch):
     monkeypatch.setattr(drdt3_module, "bf16_support", lambda device: (False, "no AMX on this test CPU"))
-    with pytest.warns(UserWarning, match="precision='bf16' is not supported here .*no AMX.*fp32"):
+    with pytest.warns(UserWarning, match="precision='bf16' is not supported here .*no AMX.*fp32") as record:
         model = make(DT3, "bf16")
+        model.setup_dataset()  # (rebuilds the policy: the timestep table is sized from the data)
+        model.learn(3)
+    assert sum("precision='bf16'" in str(w.message) for w in record) == 1  # once, not once per rebuild
     assert model._amp_dtype is None
     assert not th.is_autocast_enabled("cpu")
-    model.learn(3)
     assert np.isfinite(float(model.train_step(model._get_buffer())["loss"]))
     assert model.precision == "bf16"  # what the user asked stays the setting (another machine may have it)
 
