@@ -42,6 +42,7 @@ from sb3_drdt3.data import (
     check_action_space,
     load_trajectories,
 )
+from sb3_drdt3.compiling import compile_method
 from sb3_drdt3.data.checks import actions_outside
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
 from sb3_drdt3.serialization import atomic_target, prepare_load
@@ -576,7 +577,7 @@ class DRDT3(BaseAlgorithm):
             # than fusing saves; `fallback_random` draws them with torch's own kernels instead
             # (benchmarks/README.md, "Training fast path"). On GPUs inductor's fused RNG is the fast one.
             options = {"fallback_random": True} if self.device.type == "cpu" else None
-            self._compiled_losses = th.compile(self.compute_losses, options=options)
+            self._compiled_losses = compile_method(self.compute_losses, options=options)  # (own dynamo cache)
         return self._compiled_losses
 
     def compute_losses(

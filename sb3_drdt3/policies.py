@@ -23,6 +23,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.utils import get_device
 
 from sb3_drdt3 import context as seq_context
+from sb3_drdt3.compiling import compile_method
 from sb3_drdt3.context import SeqContext  # (importable from here too, as before the context module)
 from sb3_drdt3.data import check_action_space, flatten_observation, flatten_space
 from sb3_drdt3.fast_acting import fast_actor
@@ -436,6 +437,12 @@ class SeqPolicy(BasePolicy):
             mask = self._window_mask(context.lengths)
             # Through __call__ (forward calls act), so that `policy.compile()` speeds up acting.
             return self(*(th.as_tensor(x, device=device) for x in (*context[:4], mask)), deterministic=deterministic)
+
+    def compile(self, **kwargs: Any) -> None:
+        """``nn.Module.compile`` (``torch.compile`` of the acting path, see :meth:`forward`), with a dynamo
+        cache of this policy's own (:func:`sb3_drdt3.compiling.compile_method`): many compiled policies in
+        one process all stay compiled."""
+        self._compiled_call_impl = compile_method(self._call_impl, **kwargs)
 
     def forward(self, *args: Any, **kwargs: Any) -> th.Tensor:
         """:meth:`act` (same arguments). :meth:`predict` calls the policy itself, so
