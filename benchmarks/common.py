@@ -49,7 +49,8 @@ def make_eval_env(n_envs: int, seed: int):
 def window_diagnostics(model, n: int = 4096) -> dict:
     """Action errors (MSE in [-1, 1] units) of the coarse and refined actions on fixed dataset windows.
 
-    ``coarse_mse`` always; with a refiner also ``refined_mse`` (deterministic sampler),
+    ``coarse_mse`` and ``coarse_mae`` (mean absolute error: the fair yardstick between a model trained
+    with an L1 loss, DT3/DRDT3, and one trained with MSE, DT) always; with a refiner also ``refined_mse`` (deterministic sampler),
     ``refined_stochastic_mse``, ``refined_minus_coarse_abs`` and ``refined_vs_coarse_slope`` (per action
     dimension, the least-squares slope of refined on coarse: 1 follows it, 0 ignores it).
     """
@@ -62,7 +63,7 @@ def window_diagnostics(model, n: int = 4096) -> dict:
         states, actions, rtg, ts, mask = policy.batch_to_tensors(batch)
         coarse = policy.coarse_actions(states, actions, rtg, ts, mask)[:, -1]
         target = actions[:, -1]
-        out = {"coarse_mse": float((coarse - target).square().mean())}
+        out = {"coarse_mse": float((coarse - target).square().mean()), "coarse_mae": float((coarse - target).abs().mean())}
         if policy.refiner is not None:
             refined = policy.act(states, actions, rtg, ts, mask, deterministic=True)
             stoch = policy.act(states, actions, rtg, ts, mask, deterministic=False)
