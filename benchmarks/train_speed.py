@@ -160,7 +160,9 @@ def main() -> None:
                     1000 * flops / (result["matmul_gflops"][precision] * 1e9))
     bs0 = args.batch_sizes[0]
     if "DRDT3" in args.models:
-        result["op_tables"] = {p: op_table(models[f"DRDT3@{bs0}/{p}/eager"], buffer) for p in ("fp32", "bf16")}
+        result["op_tables"] = {f"{p} {m}": op_table(models[f"DRDT3@{bs0}/{p}/{m}"], buffer)
+                               for p, m in (("fp32", "eager"), ("bf16", "eager"), ("bf16", "compiled"))
+                               if f"DRDT3@{bs0}/{p}/{m}" in models}
     result["loadavg_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
@@ -189,8 +191,11 @@ def to_markdown(r: dict) -> str:
         pays = "never (not faster)" if pays is None else (f"{pays:.0f} steps" if pays != "-" else "-")
         lines.append(f"| {name} | {bs} | {precision} | {mode} | {c['cpu_ms_per_step']:.1f} | "
                      f"{c['speedup_vs_fp32_eager']:.2f}x | {bound} | {c['first_two_steps_s']:.1f} | {pays} |")
-    for precision, rows in r.get("op_tables", {}).items():
-        lines += ["", f"Per-op self CPU time of the eager DRDT3 step, {precision} (torch.profiler, per step):", "",
+    for label, rows in r.get("op_tables", {}).items():
+        precision, mode = label.split() if " " in label else (label, "eager")  # (older files: "fp32", "bf16")
+        lines += ["", f"Per-op self CPU time of the {mode} DRDT3 step, {precision} (torch.profiler, per step; "
+                  "`CompiledFxGraph` rows are inductor's fused kernels):" if mode == "compiled" else
+                  f"Per-op self CPU time of the {mode} DRDT3 step, {precision} (torch.profiler, per step):", "",
                   "| op | calls / step | ms / step | share |", "|---|---|---|---|"]
         lines += [f"| `{o['op']}` | {o['calls_per_step']:.0f} | {o['self_ms_per_step']:.2f} | {100 * o['share']:.1f}% |"
                   for o in rows]
