@@ -36,9 +36,12 @@ Hopper-v5: &mujoco
   warmup_steps: 10000
   weight_decay: 1.0e-4
   max_grad_norm: 0.25
-  # bf16 autocast trained 1.2-1.8x faster per step on an AMX CPU (benchmarks/results/train_speed.md; GPUs untested); fp32 is the library default
-  # (README, Usage). A machine without fast bf16 warns and uses fp32.
+  # precision: bf16 with compile: true trained DRDT3 1.7x (batch 256) / 2.0x (2048) faster per step than fp32 eager on an AMX CPU
+  # (benchmarks/results/train_speed.md; DT3 1.6x / 1.8x, DT 1.3x / 1.5x; GPUs untested), the compile (about a minute, needs a
+  # C++ compiler) paying off after 100-1000 steps: set both for long runs. fp32 eager is the library default (README, Usage);
+  # a machine without fast bf16 warns and uses fp32.
   precision: fp32
+  compile: false
   policy_kwargs:
     embed_dim: 128
     n_layers: 1
