@@ -53,7 +53,8 @@ PACKAGE_FILES = ("drdt3.py", "policies.py", "ttt.py", "attention.py", "blocks.py
                  "buffer.py", "mamba.py")
 PAPER_PARAMS = {"DT": "226.8K", "DT3": "234.6K", "DRDT3": "235K"}
 TARGETS = {
-    "train": "DRDT3 samples/s >= d3rlpy DT samples/s (same size, same batch)",
+    "train": "DRDT3 samples/s >= 2x d3rlpy DT samples/s (same size, same batch)",
+    "train_ratio": 2.0,
     "predict_1env_ms": 2.0,
     "predict_16env_over_1env": 4.0,
 }
@@ -66,7 +67,9 @@ def uptime() -> str:
         return "load average: {:.2f}, {:.2f}, {:.2f}".format(*os.getloadavg())
 
 
-def make_models(batch_size: int, threads: int, precision: str = "bf16", n_heads: int | None = None):
+def make_models(batch_size: int, threads: int, precision: str = "bf16", n_heads: int | None = None,
+                compile: bool = False) -> dict:
+    """DT, DT3 and DRDT3 at the benchmark's size; names get a " compiled" suffix with ``compile=True``."""
     import gymnasium as gym
     import torch as th
 
@@ -75,10 +78,10 @@ def make_models(batch_size: int, threads: int, precision: str = "bf16", n_heads:
     th.set_num_threads(threads)
     models = {}
     for cls in (DT, DT3, DRDT3):
-        models[cls.__name__] = cls(
+        models[cls.__name__ + (" compiled" if compile else "")] = cls(
             "MlpSeqPolicy", gym.make("Hopper-v5"), dataset=DATASET, batch_size=batch_size, context_len=6,
             learning_rate=3e-4, warmup_steps=100, seed=0, target_return=3600, return_scale=1000.0,
-            device="cpu", precision=precision,
+            device="cpu", precision=precision, compile=compile,
             policy_kwargs=dict(embed_dim=128, n_layers=1, dropout=0.1, **({"n_heads": n_heads} if n_heads else {})),
         )
     return models
@@ -155,6 +158,8 @@ def main() -> None:
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd DRDT3 predict")
     parser.add_argument("--precision", choices=["fp32", "bf16"], default="bf16",
                         help="our training path (bf16: the benchmarks' fast path; see train_speed.py for both)")
+    parser.add_argument("--train-compile", action=argparse.BooleanOptionalAction, default=True,
+                        help="also time the training step of compile=True models (the fast path)")
     parser.add_argument("--n-heads", type=int, default=None, help="attention heads (default: the library's)")
     parser.add_argument("--no-onnx", action="store_true", help="skip onnxruntime's predict latency")
     parser.add_argument("--out", type=Path, default=RESULTS / "speed.json")
@@ -179,10 +184,22 @@ def main() -> None:
     print(result["uptime_start"], flush=True)
 
     models = {bs: make_models(bs, args.threads, args.precision, args.n_heads) for bs in args.batch_sizes}
+    # The training fast path (compile=True) is timed next to eager; predict rows use the eager models.
+    trained = {bs: {**m, **(make_models(bs, args.threads, args.precision, args.n_heads, compile=True)
+                            if args.train_compile else {})} for bs, m in models.items()}
     buffer = models[args.batch_sizes[0]]["DRDT3"].setup_dataset()
-    for bs_models in models.values():
+    for bs_models in trained.values():
         for model in bs_models.values():
             model.setup_dataset(buffer)  # one loaded dataset, same windows distribution for all
+    compile_s = {}
+    for bs, bs_models in trained.items():
+        for name, model in bs_models.items():
+            if name.endswith("compiled"):
+                t0 = time.perf_counter()
+                model.train_step(buffer)  # compiles (once per batch shape)
+                compile_s[f"{name}@{bs}"] = time.perf_counter() - t0
+                print(f"  compiled {name}@{bs} in {compile_s[f'{name}@{bs}']:.0f} s", flush=True)
+    result["train_compile_s"] = compile_s
     n_heads = models[args.batch_sizes[0]]["DRDT3"].policy.n_heads
     result["config"] = f"embed 128, 1 layer, {n_heads} head(s), K=6, dropout 0.1, training precision {args.precision}"
 
@@ -192,7 +209,7 @@ def main() -> None:
         print("d3rlpy round", rnd, json.dumps(peer.get("batch", peer))[:300], flush=True)
         ours = {}
         for bs in args.batch_sizes:
-            for name, model in models[bs].items():
+            for name, model in trained[bs].items():
                 ours[f"{name}@{bs}"] = time_train(model, buffer, args.iters, warmup=3)
                 ours[f"{name}@{bs}"]["sample_s"] = time_sample(model, buffer, 20)
                 print(f"  {name}@{bs}: {ours[f'{name}@{bs}']['median_step_s'] * 1000:.1f} ms/step", flush=True)
@@ -202,7 +219,7 @@ def main() -> None:
     table = {}
     for bs in args.batch_sizes:
         rows = {}
-        for name in ("DT", "DT3", "DRDT3"):
+        for name in trained[bs]:
             best = min(r[f"{name}@{bs}"]["median_step_s"] for r in result["train_rounds"])
             sample = min(r[f"{name}@{bs}"]["sample_s"] for r in result["train_rounds"])
             cpu = min(r[f"{name}@{bs}"]["median_cpu_s"] for r in result["train_rounds"])
@@ -328,16 +345,19 @@ def to_markdown(r: dict) -> str:
                      f"{p.get('refiner', 0) / 1e3:.1f}K | {p['paper']} |")
     # Targets.
     lines += ["", "## Targets", ""]
+    need = r.get("targets", {}).get("train_ratio", 1.0)  # (files before session 4: 1x)
     for bs, rows in r["train"].items():
-        if "d3rlpy DT" in rows:
-            ratio = rows["DRDT3"]["speed_vs_d3rlpy_dt"]
-            line = (f"- train @ batch {bs}: DRDT3 {rows['DRDT3']['samples_per_s']:.0f} samples/s vs d3rlpy DT "
-                    f"{rows['d3rlpy DT']['samples_per_s']:.0f} (wall clock {ratio:.2f}x: "
-                    f"{'MET' if ratio >= 1.0 else 'NOT met'}")
-            cpu = rows["DRDT3"].get("cpu_speed_vs_d3rlpy_dt")
+        for ours in (n for n in ("DRDT3", "DRDT3 compiled") if n in rows and "d3rlpy DT" in rows):
+            ratio = rows[ours]["speed_vs_d3rlpy_dt"]
+            line = (f"- train @ batch {bs}: {ours} {rows[ours]['samples_per_s']:.0f} samples/s vs d3rlpy DT "
+                    f"{rows['d3rlpy DT']['samples_per_s']:.0f} (target {need:g}x; wall clock {ratio:.2f}x: "
+                    f"{'MET' if ratio >= need else 'NOT met'}")
+            cpu = rows[ours].get("cpu_speed_vs_d3rlpy_dt")
             if cpu is not None:
-                line += f"; CPU time {cpu:.2f}x: {'MET' if cpu >= 1.0 else 'NOT met'}"
+                line += f"; CPU time {cpu:.2f}x: {'MET' if cpu >= need else 'NOT met'}"
             lines.append(line + ")")
+    for key, seconds in r.get("train_compile_s", {}).items():
+        lines.append(f"- compile time of {key}: {seconds:.0f} s (first step)")
     p = r["predict"]["DRDT3"]
     one, ratio = p["n_envs=1"]["ms_per_call"], p["16_over_1"]
     one_cpu = p["n_envs=1"].get("cpu_ms_per_call")
