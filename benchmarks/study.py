@@ -53,9 +53,9 @@ sys.path.insert(0, str(ROOT))
 
 from common import (  # noqa: E402
     DATASETS,
-    commit_id,
     NORMALIZATION,
     RESULTS,
+    commit_id,
     finished_runs,
     load_runs,
     make_eval_env,
@@ -340,7 +340,7 @@ def write_report(runs: list[dict], grid: str) -> None:
             if not seeds:
                 continue
 
-            def gap(value) -> float:
+            def gap(value, ds: str = ds, seeds: list = seeds) -> float:
                 per = {a: [value(r) for r in _per_seed(sel, a, ds) if r["seed"] in seeds] for a in ("drdt3", "dt")}
                 return float(np.mean(per["drdt3"]) - np.mean(per["dt"]))
 

@@ -35,6 +35,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_drdt3.compiling import compile_method
 from sb3_drdt3.data import (
     DatasetError,
     TrajectoryBatch,
@@ -42,7 +43,6 @@ from sb3_drdt3.data import (
     check_action_space,
     load_trajectories,
 )
-from sb3_drdt3.compiling import compile_method
 from sb3_drdt3.data.checks import actions_outside
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
 from sb3_drdt3.serialization import atomic_target, prepare_load
