@@ -34,14 +34,13 @@ def _graphs_compiled(compile_fn, n: int) -> tuple[int, list[torch.Tensor], list[
     return counters["stats"]["unique_graphs"] - before, got, want
 
 
-def test_each_instance_gets_its_own_cache(monkeypatch):
-    import torch._dynamo.config as dynamo_config
-
-    monkeypatch.setattr(dynamo_config, "recompile_limit", 2)
+def test_each_instance_gets_its_own_cache():
     torch._dynamo.reset()
-    shared, _, _ = _graphs_compiled(torch.compile, 3)
+    with torch._dynamo.config.patch(recompile_limit=2):  # (dynamo's own patcher: its config is not a plain module)
+        shared, _, _ = _graphs_compiled(torch.compile, 3)
+        own, got, want = _graphs_compiled(compile_method, 3)
+    torch._dynamo.reset()
     assert shared == 2  # the control: the third instance of a shared code object runs eager
-    own, got, want = _graphs_compiled(compile_method, 3)
     assert own == 3  # every instance compiled
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w)
