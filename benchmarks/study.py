@@ -320,7 +320,7 @@ def write_report(runs: list[dict], grid: str) -> None:
             cells = [_fmt([r[field] for r in _per_seed(sel, algo, ds)]) for ds in datasets]
             lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
         lines.append("")
-    tail = 3  # a less noisy companion of "last": the mean over the final evaluations (supplementary, labelled)
+    tail = min(3, cfg["steps"] // cfg["eval_every"])  # a less noisy companion of "last" (supplementary, labelled)
     jumps = [abs(a["normalized_mean"] - b["normalized_mean"]) for r in sel for a, b in zip(r["curve"], r["curve"][1:])]
     lines += [f"## Mean of the last {tail} checkpoints (steps {cfg['steps'] - (tail - 1) * cfg['eval_every']}-"
               f"{cfg['steps']}; supplementary, less noisy than one checkpoint: consecutive evaluations of one run "
@@ -334,7 +334,7 @@ def write_report(runs: list[dict], grid: str) -> None:
     if "dt" in algos and "drdt3" in algos:
         lines += ["## The goal: DRDT3 (paper recipe) minus DT, per dataset (issue 11: >= +10 on medium and "
                   "medium-replay, mean of 3 seeds, last checkpoint; >= 0 on medium-expert)", "",
-                  "| dataset | seeds (both) | last | best | mean of last 3 |", "|---|---|---|---|---|"]
+                  f"| dataset | seeds (both) | last | best | mean of last {tail} |", "|---|---|---|---|---|"]
         for ds in datasets:
             seeds = sorted({r["seed"] for r in _per_seed(sel, "dt", ds)} & {r["seed"] for r in _per_seed(sel, "drdt3", ds)})
             if not seeds:
