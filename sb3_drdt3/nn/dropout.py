@@ -29,17 +29,21 @@ def dropout_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Ten
     """A bool tensor of ``shape``, True (keep) with probability ``1 - round(p * 2**16) / 2**16``."""
     n = shape.numel()
     bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(2**63), 2**63 - 1)
+    return _keep_mask(bits, shape, p)
+
+
+def _keep_mask(bits: torch.Tensor, shape: torch.Size, p: float) -> torch.Tensor:
+    """The keep mask of ``shape`` from random ``bits`` (any integer dtype, >= 16 bits per element):
+    element ``j`` is dropped when its signed 16-bit lane is among the ``round(p * 2**16)`` smallest values."""
     threshold = -(_LEVELS // 2) + round(p * _LEVELS)  # int16 values below it are dropped
-    return (bits.view(torch.int16)[:n] >= threshold).view(shape)
+    return (bits.view(torch.int16)[: shape.numel()] >= threshold).view(shape)
 
 
 def traceable_dropout_mask(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
     """:func:`dropout_mask`'s rule with an out-of-place draw (``torch.randint``, int32 viewed as two
     int16 lanes), which ``torch.compile`` traces into its graph. Same keep probability."""
-    n = shape.numel()
-    bits = torch.randint(-(2**31), 2**31 - 1, ((n + 1) // 2,), dtype=torch.int32, device=device)
-    threshold = -(_LEVELS // 2) + round(p * _LEVELS)
-    return (bits.view(torch.int16)[:n] >= threshold).view(shape)
+    bits = torch.randint(-(2**31), 2**31 - 1, ((shape.numel() + 1) // 2,), dtype=torch.int32, device=device)
+    return _keep_mask(bits, shape, p)
 
 
 class Dropout(nn.Module):
