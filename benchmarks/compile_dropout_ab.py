@@ -4,8 +4,12 @@ Variants of the masks inside the compiled graph (every model compiles with induc
 ``fallback_random``, as ``compile=True`` does on CPU), each timed against the eager bf16 step in the
 same process, all alternating within each round:
 
-- ``randint``: the library's choice (``sb3_drdt3.nn.dropout.traceable_dropout_mask``: 32 random bits
-  per two elements, drawn out of place, compared and scaled inside the fused kernels);
+- ``randint``: the library's choice (``sb3_drdt3.nn.dropout.traceable_dropout_mask``: 64 random bits
+  per four elements, drawn out of place with ``torch.randint``, compared and scaled inside the fused
+  kernels);
+- ``randint32``: the same rule from 32 random bits per two elements (the choice before session 5);
+- ``randint+explicit``: the library's mask, and an explicit softmax attention whose attention dropout
+  uses it too (in place of SDPA's Bernoulli dropout);
 - ``F.dropout``: torch's own dropout (a Bernoulli draw per element);
 - ``hash``: a counter-based hash mask (murmur3's finaliser twice over the element index, keyed by two
   seeds): pure elementwise work inductor can fuse;
@@ -50,27 +54,39 @@ def hash_mask(shape: torch.Size, p: float, device) -> torch.Tensor:
     return (fmix32(fmix32(index ^ seeds[0]) ^ seeds[1]) >= round(p * 2**32)).view(shape)
 
 
+VARIANTS = ("randint", "randint32", "randint+explicit", "F.dropout", "hash", "hash+explicit")
 library_forward = dropout_module.Dropout.forward
 library_attend = attention_module.CausalSelfAttention._attend
 
 
+def int32_mask(shape: torch.Size, p: float, device) -> torch.Tensor:
+    """The library's rule from 32 random bits per two elements, drawn out of place."""
+    bits = torch.randint(-(2**31), 2**31 - 1, ((shape.numel() + 1) // 2,), dtype=torch.int32, device=device)
+    return dropout_module._keep_mask(bits, shape, p)
+
+
 def dropout_forward(self, x: torch.Tensor) -> torch.Tensor:
     variant = getattr(self, "variant", "randint")
-    if not (self.training and self.p > 0.0 and torch.compiler.is_compiling()) or variant == "randint":
+    if not (self.training and self.p > 0.0 and torch.compiler.is_compiling()) or variant in ("randint", "randint+explicit"):
         return library_forward(self, x)
     if variant == "F.dropout":
         return F.dropout(x, self.p, training=True)
+    if variant == "randint32":
+        return x * int32_mask(x.shape, self.p, x.device).to(x.dtype) * (1.0 / (1.0 - self.p))
     return x * hash_mask(x.shape, self.p, x.device).to(x.dtype) * (1.0 / (1.0 - self.p))
 
 
 def attend(self, q, k, v, mask, p):
-    if not (getattr(self, "variant", "") == "hash+explicit" and p > 0.0 and torch.compiler.is_compiling()):
+    variant = getattr(self, "variant", "")
+    if not (variant.endswith("+explicit") and p > 0.0 and torch.compiler.is_compiling()):
         return library_attend(self, q, k, v, mask, p)
     if mask is None:
         mask = torch.ones(q.shape[0], q.shape[-2], dtype=torch.bool, device=q.device)
     scores = (q @ k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)
     weights = torch.softmax(scores.masked_fill(~self._attn_mask(mask.bool()), float("-inf")), dim=-1)
-    weights = weights * hash_mask(weights.shape, p, weights.device).to(weights.dtype) * (1.0 / (1.0 - p))
+    mask_fn = dropout_module.traceable_dropout_mask if variant.startswith("randint") else hash_mask
+    keep = mask_fn(weights.shape, p, weights.device)
+    weights = weights * keep.to(weights.dtype) * (1.0 / (1.0 - p))
     return weights @ v
 
 
@@ -78,6 +94,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", default="DRDT3", choices=["DT", "DT3", "DRDT3"])
     parser.add_argument("--rounds", type=int, default=10)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     args = parser.parse_args()
     import gymnasium as gym
 
@@ -88,7 +105,8 @@ def main() -> None:
     attention_module.CausalSelfAttention._attend = attend
     torch.set_num_threads(1)
     buffer = load_trajectories(DATASET, seed=0)
-    variants = ["eager", "randint", "F.dropout", "hash", "hash+explicit"]
+    parser_variants = args.variants
+    variants = ["eager", *parser_variants]
     models = {}
     for variant in variants:
         model = getattr(sb3_drdt3, args.model)(

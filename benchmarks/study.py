@@ -288,6 +288,22 @@ def _per_seed(runs: list[dict], algo: str, dataset: str) -> list[dict]:
     return sorted((r for r in runs if r["algo"] == algo and r["dataset"] == dataset), key=lambda r: r["seed"])
 
 
+def run_spread(runs: list[dict]) -> float:
+    """How much one run's last-checkpoint score varies: the sample std of the last scores over seeds when
+    there are 3 or more, else the pooled sample std of each run's evaluations over its second half."""
+    if len(runs) >= 3:
+        return float(np.std([r["normalized_mean"] for r in runs], ddof=1))
+    tails = [[p["normalized_mean"] for p in r["curve"][len(r["curve"]) // 2:]] for r in runs]
+    return float(np.sqrt(np.mean([np.var(t, ddof=1) for t in tails if len(t) > 1])))
+
+
+def gap_noise(runs: list[dict], dataset: str, seeds: list[int]) -> float:
+    """One standard error of mean(DRDT3 last) - mean(DT last) over ``seeds`` (see :func:`run_spread`)."""
+    n = len(seeds)
+    spread = {a: run_spread([r for r in _per_seed(runs, a, dataset) if r["seed"] in seeds]) for a in ("drdt3", "dt")}
+    return float(np.sqrt(sum(s**2 / n for s in spread.values())))
+
+
 def _fmt(values: list[float]) -> str:
     if not values:
         return "—"
@@ -337,7 +353,8 @@ def write_report(runs: list[dict], grid: str) -> None:
     if "dt" in algos and "drdt3" in algos:
         lines += ["## The goal: DRDT3 (paper recipe) minus DT, per dataset (issue 11: >= +10 on medium and "
                   "medium-replay, mean of 3 seeds, last checkpoint; >= 0 on medium-expert)", "",
-                  f"| dataset | seeds (both) | last | best | mean of last {tail} |", "|---|---|---|---|---|"]
+                  f"| dataset | seeds (both) | last | best | mean of last {tail} | noise of the last-checkpoint gap |",
+                  "|---|---|---|---|---|---|"]
         for ds in datasets:
             seeds = sorted({r["seed"] for r in _per_seed(sel, "dt", ds)} & {r["seed"] for r in _per_seed(sel, "drdt3", ds)})
             if not seeds:
@@ -349,8 +366,14 @@ def write_report(runs: list[dict], grid: str) -> None:
 
             lines.append(f"| {ds} | {len(seeds)} | {gap(lambda r: r['normalized_mean']):+.1f} | "
                          f"{gap(lambda r: r['best_normalized_mean']):+.1f} | "
-                         f"{gap(lambda r: float(np.mean([p['normalized_mean'] for p in r['curve'][-tail:]]))):+.1f} |")
-        lines.append("")
+                         f"{gap(lambda r: float(np.mean([p['normalized_mean'] for p in r['curve'][-tail:]]))):+.1f} | "
+                         f"± {gap_noise(sel, ds, seeds):.1f} |")
+        lines += ["", "Noise: one standard error of the last-checkpoint gap at this many seeds, "
+                  "sqrt(s_DRDT3^2 / n + s_DT^2 / n), where s is the spread of one run's last-checkpoint score. "
+                  "With 3+ seeds s is the seeds' sample std; with fewer it is estimated from the runs' own "
+                  "curves (the sample std of their evaluations over the second half of training, pooled), "
+                  "which is what a last-checkpoint score fluctuates by. A gap inside ±2 SE is not "
+                  "distinguishable from zero.", ""]
     ours = [a for a in algos if a in VARIANTS]
     if ours:
         lines += ["## Action error at the last checkpoint (MSE vs the dataset's actions on 4096 fixed windows, [-1, 1] units)",
