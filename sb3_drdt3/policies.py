@@ -12,6 +12,7 @@ These statistics are buffers of the policy, so a saved model predicts without it
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from typing import Any
 
@@ -428,12 +429,14 @@ class SeqPolicy(BasePolicy):
         return seq_context.window_mask(lengths, self.context_len)
 
     def _act_on_context(self, context: SeqContext, deterministic: bool) -> th.Tensor:
-        """The newest step's action ``(n_envs, act_dim)`` in ``[-1, 1]`` for ``context``, on this device."""
-        with th.inference_mode():
+        """The newest step's action ``(n_envs, act_dim)`` in ``[-1, 1]`` for ``context``, on this device.
+
+        On CPU, up to :data:`SINGLE_THREAD_ACTING_ENVS` envs act on one thread (see :func:`acting_threads`)."""
+        device = self.device  # (a property that walks the parameters: read it once)
+        with th.inference_mode(), acting_threads(device, context.states.shape[0]):
             fast = fast_actor(self)  # the same function as `act` with fewer ops (sb3_drdt3/fast_acting.py)
             if fast is not None:
                 return fast(context, deterministic)
-            device = self.device  # (a property that walks the parameters: read it once)
             mask = self._window_mask(context.lengths)
             # Through __call__ (forward calls act), so that `policy.compile()` speeds up acting.
             return self(*(th.as_tensor(x, device=device) for x in (*context[:4], mask)), deterministic=deterministic)
@@ -449,6 +452,31 @@ class SeqPolicy(BasePolicy):
         ``model.policy.compile()`` (PyTorch's ``nn.Module.compile``) compiles the acting path: after a
         one-off compilation one env step runs about 2x faster on CPU, where per-op overhead dominates."""
         return self.act(*args, **kwargs)
+
+
+# ---------------------------------------------------------------------- acting threads
+#: On CPU, :meth:`SeqPolicy.predict` for up to this many envs runs on one thread.
+SINGLE_THREAD_ACTING_ENVS = 64
+
+
+@contextlib.contextmanager
+def acting_threads(device: th.device, n_envs: int):
+    """Run the block on one torch thread when acting for few envs on CPU; restore the count after.
+
+    One env step is a few hundred tiny ops (18 tokens x 128 features): with more threads each of them
+    pays OpenMP's fork/join, and the idle workers spin, so acting gets slower in wall time and burns
+    several times the CPU (``benchmarks/acting_threads.py``; numbers in ``benchmarks/README.md``). Larger
+    batches (up to ``n_envs * 18`` tokens per op) are left to the caller's thread count.
+    """
+    n = th.get_num_threads()
+    if device.type != "cpu" or n == 1 or n_envs > SINGLE_THREAD_ACTING_ENVS:
+        yield
+        return
+    th.set_num_threads(1)
+    try:
+        yield
+    finally:
+        th.set_num_threads(n)
 
 
 # ---------------------------------------------------------------------- input checks of predict

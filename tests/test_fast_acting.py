@@ -185,3 +185,44 @@ def test_training_mode_and_compiled_policy_use_the_module_path():
     policy.eval()
     policy.compile()  # (lazy: nothing is compiled until the policy is called)
     assert fast_actor(policy) is None
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_predict_acts_on_one_thread_for_few_envs(monkeypatch, fast):
+    """With 2 torch threads, acting for up to SINGLE_THREAD_ACTING_ENVS envs runs on one thread (fast path and
+    module path alike), more envs keep both threads, and the caller's thread count is restored even when
+    acting raises."""
+    seen: list[int] = []
+    policy = make_policy()
+    if fast:
+        real_fast_actor = policies_module.fast_actor
+
+        def spy_fast_actor(p):
+            actor = real_fast_actor(p)
+            return lambda *a: (seen.append(th.get_num_threads()), actor(*a))[1]
+
+        monkeypatch.setattr(policies_module, "fast_actor", spy_fast_actor)
+    else:
+        monkeypatch.setattr(policies_module, "fast_actor", lambda p: None)
+        real_act = SeqPolicy.act
+        monkeypatch.setattr(SeqPolicy, "act", lambda self, *a, **k: (seen.append(th.get_num_threads()), real_act(self, *a, **k))[1])
+    threads = th.get_num_threads()
+    limit = policies_module.SINGLE_THREAD_ACTING_ENVS
+    try:
+        th.set_num_threads(2)
+        rng = np.random.default_rng(0)
+        for n_envs in (1, limit, limit + 1):
+            obs = rng.normal(size=(n_envs, 11)).astype(np.float32)
+            policy.predict(obs, None, np.ones(n_envs, bool), deterministic=True, rewards=np.zeros(n_envs, np.float32))
+            assert th.get_num_threads() == 2
+        assert seen == [1, 1, 2]
+
+        def boom(*args, **kwargs):
+            raise RuntimeError("acting failed")
+
+        monkeypatch.setattr(policies_module, "fast_actor", lambda p: boom)
+        with pytest.raises(RuntimeError, match="acting failed"):
+            policy.predict(obs[:1], None, np.ones(1, bool), deterministic=True, rewards=np.zeros(1, np.float32))
+        assert th.get_num_threads() == 2
+    finally:
+        th.set_num_threads(threads)
