@@ -79,6 +79,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "drdt3_state": ("DRDT3", {}, {"refiner_condition": "coarse_state"}),
     "drdt3_hidden": ("DRDT3", {}, {"refiner_condition": "coarse_hidden"}),
     "drdt3_fp32": ("DRDT3", {"precision": "fp32"}, {}),
+    # DT3 trained with DT's loss (MSE, mean over action dimensions): DT vs this isolates the block
+    "dt3_l2": ("DT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -87,7 +89,7 @@ RETURN_CONDITIONED = (*VARIANTS, "d3rlpy_dt")
 LABELS = {
     "dt": "DT", "dt3": "DT3", "drdt3": "DRDT3 (paper recipe)", "drdt3_stopgrad": "DRDT3, stop-gradient",
     "drdt3_state": "DRDT3, refiner sees the state", "drdt3_hidden": "DRDT3, refiner sees DT3's hidden state",
-    "drdt3_fp32": "DRDT3 in fp32", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
+    "drdt3_fp32": "DRDT3 in fp32", "dt3_l2": "DT3 with DT's loss (MSE)", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
 }
@@ -107,6 +109,7 @@ GRIDS: dict[str, dict] = {
         *[(a, _HM, 0) for a in ("dt", "drdt3", "dt3", "drdt3_stopgrad", "drdt3_state", "bc", "d3rlpy_iql")],
         *[(a, _HMR, 0) for a in ("dt", "drdt3")],
         *[(a, ds, s) for s in (1, 2) for ds in (_HM, _HMR) for a in ("dt", "drdt3")],
+        ("dt3_l2", _HM, 0),
         *[(a, _HMR, 0) for a in ("bc", "d3rlpy_iql", "dt3")],
         *[(a, _HME, 0) for a in ("dt", "drdt3", "dt3", "bc", "d3rlpy_iql")],
         *[(a, ds, s) for s in (1, 2) for ds in (_HM, _HMR) for a in ("dt3",)],

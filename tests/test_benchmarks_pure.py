@@ -95,3 +95,32 @@ def test_write_table(scores, tmp_path):
     # Nothing finished: no table, only the footer.
     scores.write_table([], md)
     assert "| algorithm |" not in md.read_text()
+
+
+@pytest.fixture(scope="module")
+def study():
+    spec = importlib.util.spec_from_file_location("benchmark_study", SCORES_PY.parent / "study.py")
+    module = importlib.util.module_from_spec(spec)
+    with mock.patch.dict(os.environ):
+        spec.loader.exec_module(module)
+    return module
+
+
+def study_run(algo: str, seed: int, last: float, curve: list[float]) -> dict:
+    return {"algo": algo, "dataset": "hopper-medium", "seed": seed, "normalized_mean": last,
+            "curve": [{"step": 2000 * (i + 1), "normalized_mean": v} for i, v in enumerate(curve)]}
+
+
+def test_gap_noise_from_seeds_or_from_the_curves(study):
+    """One standard error of mean(DRDT3 last) - mean(DT last): from the seeds' spread with 3 seeds, from
+    the second half of each run's curve with fewer, computed here by hand."""
+    three = [study_run(a, s, last, [0.0, last]) for a, lasts in (("drdt3", (40, 50, 60)), ("dt", (30, 30, 36)))
+             for s, last in enumerate(lasts)]
+    expected = np.sqrt(10.0**2 / 3 + np.std([30, 30, 36], ddof=1) ** 2 / 3)
+    assert study.gap_noise(three, "hopper-medium", [0, 1, 2]) == pytest.approx(expected)
+    # one seed each: curves of 6 evaluations, second half = the last 3
+    one = [study_run("drdt3", 0, 50, [0, 0, 0, 40, 50, 60]), study_run("dt", 0, 30, [99, 99, 99, 30, 32, 34])]
+    expected = np.sqrt(np.var([40, 50, 60], ddof=1) + np.var([30, 32, 34], ddof=1))
+    assert study.gap_noise(one, "hopper-medium", [0]) == pytest.approx(expected)
+    # runs of other seeds are left out
+    assert study.gap_noise(one + [study_run("dt", 1, 0, [0, 0, 0, 0, 500, 1000])], "hopper-medium", [0]) == pytest.approx(expected)
