@@ -66,7 +66,10 @@ from common import (  # noqa: E402
 )
 from d3rlpy_peer import run_d3rlpy  # noqa: E402
 
-RUNS = ROOT / "runs" / "study"
+# Checkpoints of unfinished runs (a run resumes from its last one). --runs-dir moves them out of the
+# snapshot worktree, so a later session's fresh worktree resumes them; the spawned workers read it from
+# the environment.
+RUNS = Path(os.environ.get("SB3_DRDT3_STUDY_RUNS", ROOT / "runs" / "study"))
 ETA_GRID = (0.5, 0.75, 1.0, 1.25, 1.5)
 ETA = 1.0  # the target-return rule of every curve: ETA x the best dataset return
 
@@ -477,6 +480,7 @@ def git_commit(message: str) -> None:
 
 
 def main() -> None:
+    global RESULTS, RUNS
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--grid", choices=list(GRIDS), required=True)
     parser.add_argument("--only", nargs="+", help="run only these algorithms of the grid")
@@ -494,8 +498,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "scores.json")
     parser.add_argument("--commit", action="store_true", help="git-commit the results after every finished run")
     parser.add_argument("--table-only", action="store_true")
+    parser.add_argument("--runs-dir", type=Path, default=RUNS,
+                        help="where unfinished runs keep their checkpoints (default: benchmarks/runs/study)")
     args = parser.parse_args()
-    global RESULTS
+    RUNS = args.runs_dir.resolve()
+    os.environ["SB3_DRDT3_STUDY_RUNS"] = str(RUNS)  # (the spawned workers import this module afresh)
     RESULTS = args.out.resolve().parent  # tables, plots and commits go next to the results file
     cfg = GRIDS[args.grid]
     if args.table_only:
