@@ -2,7 +2,7 @@
 single-thread guard (``sb3_drdt3.policies.acting_threads``).
 
 For DT and DRDT3 (library default sizes, untrained: latency does not depend on the weights), with
-``torch.set_num_threads(--threads)``, it times ``policy.predict`` for 1 and 16 envs on random
+``torch.set_num_threads(--threads)``, it times ``policy.predict`` for 1, 16, 64 and 256 envs on random
 observations, the guard on (the library's behaviour: few envs act on one thread) and off
 (``SINGLE_THREAD_ACTING_ENVS = 0``: every op may use all threads). Both variants alternate within
 each round; cells are the median over rounds of wall and CPU milliseconds per call. The data is the
@@ -48,7 +48,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--calls", type=int, default=200)
     parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--envs", type=int, nargs="+", default=[1, 16])
+    parser.add_argument("--envs", type=int, nargs="+", default=[1, 16, 64, 256])
     args = parser.parse_args()
     import gymnasium as gym
     import minari
@@ -68,14 +68,17 @@ def main() -> None:
     cells: dict[tuple, list[tuple[float, float]]] = {}
     rng = np.random.default_rng(0)
     load_before = os.getloadavg()
-    for _ in range(args.rounds):
-        for name, model in models.items():
-            for n_envs in args.envs:
-                for variant, limit in variants.items():
-                    policies_module.SINGLE_THREAD_ACTING_ENVS = limit
-                    cells.setdefault((name, n_envs, variant), []).append(
-                        time_predict(model.policy, n_envs, args.calls, rng))
-    policies_module.SINGLE_THREAD_ACTING_ENVS = default_limit
+    try:
+        for round_ in range(args.rounds):
+            for name, model in models.items():
+                for n_envs in args.envs:
+                    order = list(variants.items())
+                    for variant, limit in order if round_ % 2 == 0 else order[::-1]:  # (alternating order)
+                        policies_module.SINGLE_THREAD_ACTING_ENVS = limit
+                        cells.setdefault((name, n_envs, variant), []).append(
+                            time_predict(model.policy, n_envs, args.calls, rng))
+    finally:
+        policies_module.SINGLE_THREAD_ACTING_ENVS = default_limit
     rows = []
     print(f"torch {torch.__version__}, {args.threads} torch threads, {os.cpu_count()} CPUs, load "
           f"{load_before[0]:.1f} -> {os.getloadavg()[0]:.1f}; median of {args.rounds} rounds of {args.calls} calls")

@@ -79,6 +79,37 @@ def window_diagnostics(model, n: int = 4096) -> dict:
     return out
 
 
+def conditioning_diagnostics(model, shift: float, n: int = 4096) -> dict:
+    """How much the coarse action depends on the return-to-go, next to how much it depends on the state.
+
+    On the same fixed dataset windows as :func:`window_diagnostics` (actions in [-1, 1] units):
+    ``rtg_effect`` = mean |a(RTG + shift) - a(RTG - shift)| / 2, every return-to-go of the window moved by
+    ``shift`` (the study passes half the dataset's best return: "ask for more / less"); ``state_effect``
+    = mean |a - a'| where a' has the newest state taken from another window (a random permutation);
+    ``rtg_effect_ratio`` = their quotient. A model that ignores the return it is asked for has
+    ``rtg_effect`` near 0; the ratio says how that compares with what the state does to the action.
+    """
+    import torch as th
+
+    batch = model.setup_dataset().sample(n, model.context_len, rng=np.random.default_rng(12345))
+    policy = model.policy
+    policy.set_training_mode(False)
+    with th.inference_mode():
+        states, actions, rtg, ts, mask = policy.batch_to_tensors(batch)
+
+        def coarse(s, r):
+            return policy.coarse_actions(s, actions, r, ts, mask)[:, -1]
+
+        base = coarse(states, rtg)
+        up, down = coarse(states, rtg + shift), coarse(states, rtg - shift)
+        other = states.clone()
+        other[:, -1] = states[th.as_tensor(np.random.default_rng(0).permutation(n)), -1]
+        rtg_effect = float(((up - down).abs() / 2).mean())
+        state_effect = float((coarse(other, rtg) - base).abs().mean())
+    return {"rtg_shift": float(shift), "rtg_effect": rtg_effect, "state_effect": state_effect,
+            "rtg_effect_ratio": rtg_effect / state_effect if state_effect > 0 else float("nan")}
+
+
 # ---------------------------------------------------------------------------------------- result store
 def load_runs(path: Path) -> list[dict]:
     """The runs of a JSON store (``{"runs": [...]}``); none when the file does not exist."""

@@ -8,8 +8,8 @@ runs of return-conditioned methods also evaluate their final model at every ``ET
 (the target-return sweep: returned vs asked).
 
 Runs are resumable: ours save a checkpoint (model, optimizer, RNG) after every evaluation in
-``benchmarks/runs/study/<grid>/<run>/`` (gitignored) and continue from it (bit-exact) when the
-study is started again; BC and the d3rlpy peers are short and rerun from scratch. Every finished
+``--runs-dir`` (default ``benchmarks/runs/study``; gitignored), in ``<grid>/<run>/``, and continue from it
+(bit-exact) when the study is started again with the same ``--runs-dir``; BC and the d3rlpy peers are short and rerun from scratch. Every finished
 run is appended to ``results/scores.json`` at once (with ``"study": <grid>``), and the grid's
 tables (``results/study_<grid>.md``) and plots (``results/study_<grid>_*.png``) are rewritten;
 ``--commit`` also commits them, so a study longer than one session loses nothing.
@@ -25,12 +25,14 @@ worktree's code is imported, results go to the main checkout's ``--out``)::
 
     git worktree add ../study_wt HEAD && cd ../study_wt
     PYTHONPATH=$PWD OMP_NUM_THREADS=1 nohup python benchmarks/study.py --grid heads --jobs 2 --commit \
-        --out /path/to/main/benchmarks/results/scores.json > /tmp/study_heads.log 2>&1 &
+        --out /path/to/main/benchmarks/results/scores.json --runs-dir /path/to/main/benchmarks/runs/study \
+        > /tmp/study_heads.log 2>&1 &
 
 or directly in the checkout::
 
     OMP_NUM_THREADS=1 nohup python benchmarks/study.py --grid main --jobs 2 --commit > benchmarks/results/study_main.log 2>&1 &
     python benchmarks/study.py --grid main --table-only
+    python benchmarks/study.py --grid main --backfill-conditioning --runs-dir ...  # diagnostic of older runs
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ from common import (  # noqa: E402
     NORMALIZATION,
     RESULTS,
     commit_id,
+    conditioning_diagnostics,
     finished_runs,
     load_runs,
     make_eval_env,
@@ -232,8 +235,9 @@ def run_ours(spec: dict) -> dict:
             record["coarse_only_returns"] = _evaluate(model, spec, spec["target_return"])
         finally:
             model.policy.refiner = refiner
+    best = spec["target_return"] / spec["eta"]  # the dataset's best episode return
+    record["conditioning"] = conditioning_diagnostics(model, shift=0.5 * best)  # does it use the asked return?
     if spec["seed"] == 0:
-        best = spec["target_return"] / spec["eta"]
         record["target_sweep"] = [{"eta": eta, "target": eta * best, "returns": _evaluate(model, spec, eta * best)}
                                   for eta in ETA_GRID]
     return record
@@ -248,6 +252,26 @@ def run_bc(spec: dict) -> dict:
 
 def run_peer(spec: dict) -> dict:
     return run_d3rlpy(spec, eval_every=spec["eval_every"])
+
+
+def backfill_conditioning(path: Path, grid: str) -> None:
+    """Add ``conditioning`` to the grid's finished sb3_drdt3 runs that lack it, from the final model their run
+    folder still holds (a run that finished before the diagnostic existed)."""
+    import sb3_drdt3
+
+    for rec in load_runs(path):
+        if rec.get("study") != grid or rec["algo"] not in VARIANTS or "conditioning" in rec or "error" in rec:
+            continue
+        ckpt = run_dir(rec) / "model.zip"
+        if not ckpt.exists():
+            continue
+        progress = json.loads((ckpt.parent / "progress.json").read_text())
+        if progress["curve"][-1]["step"] != rec["steps"]:
+            continue  # (not the final model)
+        model = getattr(sb3_drdt3, VARIANTS[rec["algo"]][0]).load(ckpt, dataset=DATASETS[rec["dataset"]], device="cpu")
+        rec["conditioning"] = conditioning_diagnostics(model, shift=0.5 * rec["target_return"] / rec["eta"])
+        append_run(path, rec)
+        print(f"{rec['algo']} {rec['dataset']} seed {rec['seed']}: {rec['conditioning']}", flush=True)
 
 
 def run_one(spec: dict) -> dict:
@@ -295,12 +319,17 @@ def _per_seed(runs: list[dict], algo: str, dataset: str) -> list[dict]:
 
 
 def run_spread(runs: list[dict]) -> float:
-    """How much one run's last-checkpoint score varies: the sample std of the last scores over seeds when
-    there are 3 or more, else the pooled sample std of each run's evaluations over its second half."""
+    """How much one run's last-checkpoint score varies: with 3 or more seeds the sample std of their last
+    scores; with fewer, the pooled sample std of each run's evaluations over its second half (the wobble of
+    one trained run, a lower bound: it leaves out how much the seeds' policies differ), or the 2 seeds' std
+    if that is larger. NaN when neither can be computed."""
+    lasts = [r["normalized_mean"] for r in runs]
     if len(runs) >= 3:
-        return float(np.std([r["normalized_mean"] for r in runs], ddof=1))
+        return float(np.std(lasts, ddof=1))
     tails = [[p["normalized_mean"] for p in r["curve"][len(r["curve"]) // 2:]] for r in runs]
-    return float(np.sqrt(np.mean([np.var(t, ddof=1) for t in tails if len(t) > 1])))
+    within = [np.var(t, ddof=1) for t in tails if len(t) > 1]
+    spread = float(np.sqrt(np.mean(within))) if within else float("nan")
+    return max(spread, float(np.std(lasts, ddof=1))) if len(runs) == 2 else spread
 
 
 def gap_noise(runs: list[dict], dataset: str, seeds: list[int]) -> float:
@@ -373,13 +402,13 @@ def write_report(runs: list[dict], grid: str) -> None:
             lines.append(f"| {ds} | {len(seeds)} | {gap(lambda r: r['normalized_mean']):+.1f} | "
                          f"{gap(lambda r: r['best_normalized_mean']):+.1f} | "
                          f"{gap(lambda r: float(np.mean([p['normalized_mean'] for p in r['curve'][-tail:]]))):+.1f} | "
-                         f"± {gap_noise(sel, ds, seeds):.1f} |")
+                         + (f"± {noise:.1f} |" if np.isfinite(noise := gap_noise(sel, ds, seeds)) else "— |"))
         lines += ["", "Noise: one standard error of the last-checkpoint gap at this many seeds, "
                   "sqrt(s_DRDT3^2 / n + s_DT^2 / n), where s is the spread of one run's last-checkpoint score. "
-                  "With 3+ seeds s is the seeds' sample std; with fewer it is estimated from the runs' own "
-                  "curves (the sample std of their evaluations over the second half of training, pooled), "
-                  "which is what a last-checkpoint score fluctuates by. A gap inside ±2 SE is not "
-                  "distinguishable from zero.", ""]
+                  "With 3+ seeds s is the seeds' sample std; with fewer it is the larger of the seeds' std (2 "
+                  "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
+                  "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
+                  "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]
     ours = [a for a in algos if a in VARIANTS]
     if ours:
         lines += ["## Action error at the last checkpoint (MSE vs the dataset's actions on 4096 fixed windows, [-1, 1] units)",
@@ -400,6 +429,22 @@ def write_report(runs: list[dict], grid: str) -> None:
                              + (f"{np.mean(stoch):.1f}" if stoch else "—") + " | "
                              + (f"{np.mean(bypass):.1f}" if bypass else "—") + " | "
                              + " ".join(f"{v:.0f}" for v in curve) + " |")
+        lines.append("")
+    cond = [r for r in sel if "conditioning" in r]
+    if cond:
+        lines += ["## Does the model use the return it is asked for? (final model, the same 4096 windows)", "",
+                  "RTG effect: mean |a(RTG + s) - a(RTG - s)| / 2 of the coarse action ([-1, 1] units), every "
+                  "return-to-go of the window moved by s = half the dataset's best return; state effect: mean "
+                  "|a - a'| with the newest state swapped for another window's (see `common.conditioning_diagnostics`).",
+                  "", "| algorithm | dataset | seeds | RTG effect | state effect | ratio |", "|---|---|---|---|---|---|"]
+        for algo in ours:
+            for ds in datasets:
+                rs = _per_seed(cond, algo, ds)
+                if rs:
+                    c = {k: np.mean([r["conditioning"][k] for r in rs]) for k in ("rtg_effect", "state_effect",
+                                                                                 "rtg_effect_ratio")}
+                    lines.append(f"| {LABELS.get(algo, algo)} | {ds} | {len(rs)} | {c['rtg_effect']:.3f} | "
+                                 f"{c['state_effect']:.3f} | {c['rtg_effect_ratio']:.2f} |")
         lines.append("")
     sweeps = [r for r in sel if r.get("target_sweep")]
     if sweeps:
@@ -498,14 +543,19 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "scores.json")
     parser.add_argument("--commit", action="store_true", help="git-commit the results after every finished run")
     parser.add_argument("--table-only", action="store_true")
+    parser.add_argument("--backfill-conditioning", action="store_true",
+                        help="add the return-conditioning diagnostic to finished runs whose final model is in --runs-dir")
     parser.add_argument("--runs-dir", type=Path, default=RUNS,
-                        help="where unfinished runs keep their checkpoints (default: benchmarks/runs/study)")
+                        help="where unfinished runs keep their checkpoints (default: $SB3_DRDT3_STUDY_RUNS, else "
+                        "benchmarks/runs/study of this script's tree)")
     args = parser.parse_args()
     RUNS = args.runs_dir.resolve()
     os.environ["SB3_DRDT3_STUDY_RUNS"] = str(RUNS)  # (the spawned workers import this module afresh)
     RESULTS = args.out.resolve().parent  # tables, plots and commits go next to the results file
     cfg = GRIDS[args.grid]
-    if args.table_only:
+    if args.backfill_conditioning:
+        backfill_conditioning(args.out, args.grid)
+    if args.table_only or args.backfill_conditioning:
         write_report(load_runs(args.out), args.grid)
         return
     best = {ds: best_return(ds) for ds in {ds for _, ds, _ in cfg["runs"]}}
@@ -519,6 +569,8 @@ def main() -> None:
     ]
     done = {key(r) for r in load_runs(args.out) if "error" not in r}
     specs = [s for s in specs if key(s) not in done]
+    print(f"checkpoints in {RUNS}; resuming: {', '.join(run_dir(s).name for s in specs if (run_dir(s) / 'model.zip').exists()) or 'none'}",
+          flush=True)
     for rec in finished_runs(run_one, specs, args.jobs):
         runs = append_run(args.out, rec)
         write_report(runs, args.grid)

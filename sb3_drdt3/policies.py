@@ -13,6 +13,7 @@ These statistics are buffers of the policy, so a saved model predicts without it
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -455,8 +456,10 @@ class SeqPolicy(BasePolicy):
 
 
 # ---------------------------------------------------------------------- acting threads
-#: On CPU, :meth:`SeqPolicy.predict` for up to this many envs runs on one thread.
+#: On CPU, :meth:`SeqPolicy.predict` for up to this many envs runs on one torch thread; 0 switches that off.
 SINGLE_THREAD_ACTING_ENVS = 64
+# (torch's native thread pool, unlike OpenMP, cannot change its size once parallel work has started)
+_OPENMP = "OpenMP" in th.__config__.parallel_info()
 
 
 @contextlib.contextmanager
@@ -466,10 +469,14 @@ def acting_threads(device: th.device, n_envs: int):
     One env step is a few hundred tiny ops (18 tokens x 128 features): with more threads each of them
     pays OpenMP's fork/join, and the idle workers spin, so acting gets slower in wall time and burns
     several times the CPU (``benchmarks/acting_threads.py``; numbers in ``benchmarks/README.md``). Larger
-    batches (up to ``n_envs * 18`` tokens per op) are left to the caller's thread count.
+    batches are left to the caller's thread count. Only the main thread does this (``torch.set_num_threads``
+    is process-wide: a thread that first touches torch meanwhile would keep one thread), and only with
+    OpenMP. A ``policy.compile()``'d policy that acts both below and above the limit compiles twice (inductor's
+    CPU kernels are specialised to the thread count).
     """
     n = th.get_num_threads()
-    if device.type != "cpu" or n == 1 or n_envs > SINGLE_THREAD_ACTING_ENVS:
+    if (device.type != "cpu" or n == 1 or n_envs > SINGLE_THREAD_ACTING_ENVS or not _OPENMP
+            or threading.current_thread() is not threading.main_thread()):
         yield
         return
     th.set_num_threads(1)

@@ -124,3 +124,35 @@ def test_gap_noise_from_seeds_or_from_the_curves(study):
     assert study.gap_noise(one, "hopper-medium", [0]) == pytest.approx(expected)
     # runs of other seeds are left out
     assert study.gap_noise(one + [study_run("dt", 1, 0, [0, 0, 0, 0, 500, 1000])], "hopper-medium", [0]) == pytest.approx(expected)
+
+
+@pytest.fixture(scope="module")
+def common():
+    import sys
+
+    sys.path.insert(0, str(SCORES_PY.parent))
+    try:
+        spec = importlib.util.spec_from_file_location("benchmark_common", SCORES_PY.parent / "common.py")
+        module = importlib.util.module_from_spec(spec)
+        with mock.patch.dict(os.environ):
+            spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(SCORES_PY.parent))
+    return module
+
+
+def test_conditioning_diagnostic_is_zero_for_a_model_blind_to_the_return(common):
+    """With the return-to-go embedding's weight zeroed the network cannot see the asked return: the RTG
+    effect is exactly 0 while the state still moves the action; with the weight back it is not 0."""
+    import torch as th
+
+    from toys import tiny_model
+
+    model = tiny_model()
+    seeing = common.conditioning_diagnostics(model, shift=5.0, n=256)
+    assert seeing["rtg_effect"] > 0 and seeing["state_effect"] > 0
+    with th.no_grad():
+        model.policy.dt3.embed_return.weight.zero_()
+    blind = common.conditioning_diagnostics(model, shift=5.0, n=256)
+    assert blind["rtg_effect"] == 0.0 and blind["rtg_effect_ratio"] == 0.0
+    assert blind["state_effect"] == pytest.approx(seeing["state_effect"], rel=0.5)

@@ -216,6 +216,14 @@ def test_predict_acts_on_one_thread_for_few_envs(monkeypatch, fast):
             policy.predict(obs, None, np.ones(n_envs, bool), deterministic=True, rewards=np.zeros(n_envs, np.float32))
             assert th.get_num_threads() == 2
         assert seen == [1, 1, 2]
+        # another thread acts with what it has: set_num_threads is process-wide, so only the main thread changes it
+        import threading
+
+        worker = threading.Thread(target=lambda: policy.predict(obs[:1], None, np.ones(1, bool), deterministic=True,
+                                                                rewards=np.zeros(1, np.float32)))
+        worker.start()
+        worker.join()
+        assert seen[-1] == 2 and th.get_num_threads() == 2
 
         def boom(*args, **kwargs):
             raise RuntimeError("acting failed")

@@ -65,3 +65,17 @@ def test_compiled_dropout_keeps_rate_scaling_and_gradient():
     torch.testing.assert_close(y.detach()[~dropped], 2.0 * x.detach()[~dropped] / (1 - p), rtol=1e-4, atol=0)
     torch.testing.assert_close(x.grad, 2.0 * (~dropped).float() / (1 - p), rtol=1e-4, atol=0)
     assert not torch.equal(fn(x.detach()) == 0, dropped)  # a new mask every call
+
+
+def test_traceable_mask_is_the_eager_mask_from_the_same_seed():
+    """The compiled path's out-of-place draw gives exactly the eager mask under the same seed, for sizes that
+    are and are not multiples of the four lanes per draw (so lane slicing drops nothing and reuses nothing)."""
+    from sb3_drdt3.nn.dropout import dropout_mask, traceable_dropout_mask
+
+    for shape in [(0,), (1,), (3,), (5,), (4, 4), (257, 18, 129)]:
+        torch.manual_seed(7)
+        eager = dropout_mask(torch.Size(shape), 0.1, torch.device("cpu"))
+        torch.manual_seed(7)
+        traced = traceable_dropout_mask(torch.Size(shape), 0.1, torch.device("cpu"))
+        assert eager.shape == traced.shape == shape
+        assert torch.equal(eager, traced)
