@@ -156,3 +156,19 @@ def test_conditioning_diagnostic_is_zero_for_a_model_blind_to_the_return(common)
     blind = common.conditioning_diagnostics(model, shift=5.0, n=256)
     assert blind["rtg_effect"] == 0.0 and blind["rtg_effect_ratio"] == 0.0
     assert blind["state_effect"] == pytest.approx(seeing["state_effect"], rel=0.5)
+
+
+def test_rtg_information_probe_sees_a_quadratic_dependence_and_not_noise():
+    """held_out_r2 of the quadratic probe: ~1 for an action that is a quadratic function of the inputs, ~0 for
+    an action independent of them, and adding an informative column raises it (the 'RTG adds' column)."""
+    spec = importlib.util.spec_from_file_location("benchmark_rtg", SCORES_PY.parent / "rtg_information.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    rng = np.random.default_rng(0)
+    n = 4000
+    s, g = rng.normal(size=(n, 3)), rng.normal(size=(n, 1))
+    train, test = np.arange(3000), np.arange(3000, n)
+    a = np.stack([s[:, 0] * s[:, 1] - s[:, 2], 0.5 * g[:, 0] ** 2 + s[:, 0]], axis=1)
+    assert module.held_out_r2(module.quadratic(s, g), a, train, test) > 0.999
+    assert abs(module.held_out_r2(module.quadratic(s, g), rng.normal(size=(n, 2)), train, test)) < 0.02
+    assert module.held_out_r2(module.quadratic(s, g), a, train, test) > module.held_out_r2(module.quadratic(s), a, train, test) + 0.2
