@@ -62,7 +62,7 @@ def main() -> None:
               f"corr(return, length) {corr:.2f}", flush=True)
     lines = ["# What the return-to-go tells about the action (`benchmarks/rtg_information.py`)", "",
              "Held-out R^2 of a quadratic least-squares fit of the action on the inputs (80/20 split of the "
-             "steps, seed 0); "RTG adds" is what return conditioning has to work with.", "",
+             "steps, seed 0); 'RTG adds' is what return conditioning has to work with.", "",
              "| dataset | steps | state | state + timestep | state + timestep + RTG | RTG adds | corr(return, length) |",
              "|---|---|---|---|---|---|---|"]
     lines += [f"| {n} | {steps} | {a:.3f} | {b:.3f} | {c:.3f} | {c - b:+.3f} | {corr:.2f} |"

@@ -145,7 +145,6 @@ def test_conditioning_diagnostic_is_zero_for_a_model_blind_to_the_return(common)
     """With the return-to-go embedding's weight zeroed the network cannot see the asked return: the RTG
     effect is exactly 0 while the state still moves the action; with the weight back it is not 0."""
     import torch as th
-
     from toys import tiny_model
 
     model = tiny_model()
@@ -171,4 +170,4 @@ def test_rtg_information_probe_sees_a_quadratic_dependence_and_not_noise():
     a = np.stack([s[:, 0] * s[:, 1] - s[:, 2], 0.5 * g[:, 0] ** 2 + s[:, 0]], axis=1)
     assert module.held_out_r2(module.quadratic(s, g), a, train, test) > 0.999
     assert abs(module.held_out_r2(module.quadratic(s, g), rng.normal(size=(n, 2)), train, test)) < 0.02
-    assert module.held_out_r2(module.quadratic(s, g), a, train, test) > module.held_out_r2(module.quadratic(s), a, train, test) + 0.2
+    assert module.held_out_r2(module.quadratic(s, g), a, train, test) > module.held_out_r2(module.quadratic(s), a, train, test) + 0.1  # (g^2 is 1/7 of the variance)
