@@ -457,7 +457,7 @@ class SeqPolicy(BasePolicy):
 
 # ---------------------------------------------------------------------- acting threads
 #: On CPU, :meth:`SeqPolicy.predict` for up to this many envs runs on one torch thread; 0 switches that off.
-SINGLE_THREAD_ACTING_ENVS = 64
+SINGLE_THREAD_ACTING_ENVS = 8
 # (torch's native thread pool, unlike OpenMP, cannot change its size once parallel work has started)
 _OPENMP = "OpenMP" in th.__config__.parallel_info()
 
