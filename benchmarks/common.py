@@ -46,6 +46,14 @@ def make_eval_env(n_envs: int, seed: int):
     return venv
 
 
+def fixed_windows(model, n: int):
+    """The same ``n`` dataset windows for every diagnostic of every run (seeded), as the policy's tensors;
+    the policy is put in evaluation mode."""
+    batch = model.setup_dataset().sample(n, model.context_len, rng=np.random.default_rng(12345))
+    model.policy.set_training_mode(False)
+    return model.policy.batch_to_tensors(batch)
+
+
 def window_diagnostics(model, n: int = 4096) -> dict:
     """Action errors (MSE in [-1, 1] units) of the coarse and refined actions on fixed dataset windows.
 
@@ -56,11 +64,9 @@ def window_diagnostics(model, n: int = 4096) -> dict:
     """
     import torch as th
 
-    batch = model.setup_dataset().sample(n, model.context_len, rng=np.random.default_rng(12345))
     policy = model.policy
-    policy.set_training_mode(False)
     with th.inference_mode():
-        states, actions, rtg, ts, mask = policy.batch_to_tensors(batch)
+        states, actions, rtg, ts, mask = fixed_windows(model, n)
         coarse = policy.coarse_actions(states, actions, rtg, ts, mask)[:, -1]
         target = actions[:, -1]
         out = {"coarse_mse": float((coarse - target).square().mean()), "coarse_mae": float((coarse - target).abs().mean())}
@@ -91,11 +97,9 @@ def conditioning_diagnostics(model, shift: float, n: int = 4096) -> dict:
     """
     import torch as th
 
-    batch = model.setup_dataset().sample(n, model.context_len, rng=np.random.default_rng(12345))
     policy = model.policy
-    policy.set_training_mode(False)
     with th.inference_mode():
-        states, actions, rtg, ts, mask = policy.batch_to_tensors(batch)
+        states, actions, rtg, ts, mask = fixed_windows(model, n)
 
         def coarse(s, r):
             return policy.coarse_actions(s, actions, r, ts, mask)[:, -1]

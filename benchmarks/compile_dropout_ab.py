@@ -105,8 +105,7 @@ def main() -> None:
     attention_module.CausalSelfAttention._attend = attend
     torch.set_num_threads(1)
     buffer = load_trajectories(DATASET, seed=0)
-    parser_variants = args.variants
-    variants = ["eager", *parser_variants]
+    variants = ["eager", *args.variants]
     models = {}
     for variant in variants:
         model = getattr(sb3_drdt3, args.model)(
