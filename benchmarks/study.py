@@ -342,6 +342,19 @@ def gap_noise(runs: list[dict], dataset: str, seeds: list[int]) -> float:
     return float(np.sqrt(sum(s**2 / n for s in spread.values())))
 
 
+def second_half_trend(run: dict) -> tuple[float, float | None]:
+    """Is the run still improving? The least-squares slope of its normalised score over the evaluations of
+    the second half of training (steps >= half the last step), in points per 10,000 steps, and its coarse
+    action MSE at the last evaluation over the one at the start of that half (None without MSEs)."""
+    half = run["curve"][-1]["step"] / 2
+    tail = [p for p in run["curve"] if p["step"] >= half]
+    steps = np.array([p["step"] for p in tail], dtype=float)
+    scores = np.array([p["normalized_mean"] for p in tail], dtype=float)
+    slope = float(np.polyfit(steps / 10_000, scores, 1)[0]) if len(tail) > 1 else float("nan")
+    mse = [p.get("coarse_mse") for p in (tail[0], tail[-1])]
+    return slope, (mse[1] / mse[0] if None not in mse else None)
+
+
 def _fmt(values: list[float]) -> str:
     if not values:
         return "—"
@@ -412,6 +425,25 @@ def write_report(runs: list[dict], grid: str) -> None:
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
                   "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
                   "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]
+    half = cfg["steps"] // 2
+    lines += [f"## Are the curves still rising? (the second half of training, steps {half}-{cfg['steps']})", "",
+              "Slope: the least-squares slope of the normalised score over that half's evaluations, in points per "
+              "10,000 steps, mean ± standard error over seeds (one seed: its own slope); a slope inside ±2 SE is "
+              "flat. Fit: the coarse action MSE on the fixed windows at the end over the one at the half "
+              "(below 1: the model still fits the data better).", "",
+              "| algorithm | dataset | seeds | score slope (points / 10k steps) | fit: MSE end / MSE half |",
+              "|---|---|---|---|---|"]
+    for algo in algos:
+        for ds in datasets:
+            trends = [second_half_trend(r) for r in _per_seed(sel, algo, ds)]
+            if not trends:
+                continue
+            slopes = [t[0] for t in trends]
+            fits = [t[1] for t in trends if t[1] is not None]
+            spread = f" ± {np.std(slopes, ddof=1) / np.sqrt(len(slopes)):.1f}" if len(slopes) > 1 else ""
+            lines.append(f"| {LABELS.get(algo, algo)} | {ds} | {len(trends)} | {np.mean(slopes):+.1f}{spread} | "
+                         + (f"{np.mean(fits):.2f}" if fits else "—") + " |")
+    lines.append("")
     ours = [a for a in algos if a in VARIANTS]
     if ours:
         lines += ["## Action error at the last checkpoint (MSE vs the dataset's actions on 4096 fixed windows, [-1, 1] units)",

@@ -126,6 +126,21 @@ def test_gap_noise_from_seeds_or_from_the_curves(study):
     assert study.gap_noise(one + [study_run("dt", 1, 0, [0, 0, 0, 0, 500, 1000])], "hopper-medium", [0]) == pytest.approx(expected)
 
 
+def test_second_half_trend_is_the_slope_of_the_later_evaluations(study):
+    """A curve that falls, then rises by 3 points per 2000 steps from its middle on: slope 15 per 10k steps,
+    whatever came before; the fit ratio compares the coarse MSE at the last evaluation with the one at the
+    half."""
+    run = study_run("dt", 0, 0, [90, 80, 70, 60, 50, 10, 13, 16, 19, 22])  # steps 2000..20000; half = 10000
+    for point, mse in zip(run["curve"], [0.9, 0.8, 0.7, 0.6, 0.08, 0.07, 0.06, 0.05, 0.04, 0.02]):
+        point["coarse_mse"] = mse
+    run["curve"][4]["normalized_mean"] = 7  # step 10000 belongs to the second half: 7, 10, ..., 22
+    slope, fit = study.second_half_trend(run)
+    assert slope == pytest.approx(15.0)
+    assert fit == pytest.approx(0.02 / 0.08)
+    del run["curve"][4]["coarse_mse"]
+    assert study.second_half_trend(run)[1] is None
+
+
 @pytest.fixture(scope="module")
 def common():
     import sys
