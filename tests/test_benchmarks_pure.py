@@ -186,3 +186,25 @@ def test_rtg_information_probe_sees_a_quadratic_dependence_and_not_noise():
     assert module.held_out_r2(module.quadratic(s, g), a, train, test) > 0.999
     assert abs(module.held_out_r2(module.quadratic(s, g), rng.normal(size=(n, 2)), train, test)) < 0.02
     assert module.held_out_r2(module.quadratic(s, g), a, train, test) > module.held_out_r2(module.quadratic(s), a, train, test) + 0.1  # (g^2 is 1/7 of the variance)
+
+
+def test_gpu_speed_table_gives_the_speed_up_over_fp32_eager_of_the_same_model_and_batch():
+    spec = importlib.util.spec_from_file_location("benchmark_gpu_speed", SCORES_PY.parent / "gpu_speed.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    def cell(model, batch, precision, compile, walls):
+        return {"model": model, "batch": batch, "precision": precision, "compile": compile, "warmup_s": 1.0,
+                "wall_s": walls, "cpu_s": [w / 2 for w in walls], "peak_mib": 10.0}
+
+    result = {"device_name": "test GPU", "torch": "x", "python": "y", "iters": 5, "rounds_done": 2, "cells": {
+        "DT@256/fp32/eager": cell("DT", 256, "fp32", False, [0.030, 0.020]),
+        "DT@256/bf16/compiled": cell("DT", 256, "bf16", True, [0.004, 0.005]),
+        "DRDT3@256/fp32/eager": cell("DRDT3", 256, "fp32", False, [0.100, 0.100]),
+    }}
+    rows = [line.split(" | ") for line in module.to_markdown(result).splitlines() if line.startswith(("| DT ", "| DRDT3 "))]
+    by_key = {(r[0].strip("| "), r[2], r[3]): r for r in rows}
+    compiled = by_key[("DT", "bf16", "True")]
+    assert compiled[4] == "4.00" and compiled[5] == "2.00"  # best round's ms, and that round's host CPU ms
+    assert compiled[6] == f"{0.020 / 0.004:.2f}x"  # DT's fp32 eager best over this best, not DRDT3's
+    assert by_key[("DRDT3", "fp32", "False")][6] == "1.00x"

@@ -3,9 +3,14 @@
 bf16 must stay close to fp32: one forward within a stated tolerance, and the training loss after a
 few hundred steps on a small fixed dataset within a stated band of fp32's, over several seeds. Where
 bf16 is not supported the model warns and trains in fp32. Both options are saved with the model.
+
+The models train on ``$SB3_DRDT3_TEST_DEVICE`` (default ``cpu``): ``benchmarks/gpu_check.sh`` runs this
+file with ``cuda`` on a GPU machine.
 """
 
 from __future__ import annotations
+
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -18,8 +23,9 @@ from sb3_drdt3 import DRDT3, DT, DT3
 from sb3_drdt3.data import TrajectoryBuffer
 
 OBS, ACT, EP = 5, 2, 40
-BF16 = drdt3_module.bf16_support(th.device("cpu"))[0]
-needs_bf16 = pytest.mark.skipif(not BF16, reason="this CPU/torch has no fast bf16")
+DEVICE = os.environ.get("SB3_DRDT3_TEST_DEVICE", "cpu")
+BF16 = drdt3_module.bf16_support(th.device(DEVICE))[0]
+needs_bf16 = pytest.mark.skipif(not BF16, reason=f"this {DEVICE}/torch has no fast bf16")
 
 
 class Box5Env(gym.Env):
@@ -49,7 +55,7 @@ def fixed_buffer(seed: int = 0) -> TrajectoryBuffer:
 
 def make(cls=DRDT3, precision="fp32", seed=0, batch_size=64, **kwargs):
     return cls("MlpSeqPolicy", Box5Env(), dataset=fixed_buffer(), batch_size=batch_size, context_len=4, learning_rate=1e-3,
-               warmup_steps=10, seed=seed, precision=precision, device="cpu",
+               warmup_steps=10, seed=seed, precision=precision, device=DEVICE,
                policy_kwargs=dict(embed_dim=32, n_heads=2, dropout=0.1), **kwargs)
 
 
@@ -117,7 +123,7 @@ def test_precision_and_compile_are_saved(tmp_path):
     model = make(DT3, "bf16", compile=False)
     model.learn(2)
     model.save(tmp_path / "m")
-    loaded = DT3.load(tmp_path / "m", env=Box5Env(), dataset=fixed_buffer())
+    loaded = DT3.load(tmp_path / "m", env=Box5Env(), dataset=fixed_buffer(), device=DEVICE)
     assert loaded.precision == "bf16" and loaded.compile is False
     assert loaded._amp_dtype == (th.bfloat16 if BF16 else None)
 
