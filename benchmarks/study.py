@@ -321,24 +321,31 @@ def _per_seed(runs: list[dict], algo: str, dataset: str) -> list[dict]:
     return sorted((r for r in runs if r["algo"] == algo and r["dataset"] == dataset), key=lambda r: r["seed"])
 
 
-def run_spread(runs: list[dict]) -> float:
-    """How much one run's last-checkpoint score varies: with 3 or more seeds the sample std of their last
-    scores; with fewer, the pooled sample std of each run's evaluations over its second half (the wobble of
-    one trained run, a lower bound: it leaves out how much the seeds' policies differ), or the 2 seeds' std
-    if that is larger. NaN when neither can be computed."""
-    lasts = [r["normalized_mean"] for r in runs]
+def last_score(run: dict) -> float:
+    return run["normalized_mean"]
+
+
+def run_spread(runs: list[dict], value=last_score) -> float:
+    """How much one run's score (``value``: the last checkpoint's by default) varies: with 3 or more seeds
+    the sample std of their values; with fewer, for the last checkpoint only, the pooled sample std of each
+    run's evaluations over its second half (the wobble of one trained run, a lower bound: it leaves out how
+    much the seeds' policies differ), or the 2 seeds' std if that is larger. NaN when none applies."""
     if len(runs) >= 3:
-        return float(np.std(lasts, ddof=1))
+        return float(np.std([value(r) for r in runs], ddof=1))
+    if value is not last_score:
+        return float("nan")
+    lasts = [r["normalized_mean"] for r in runs]
     tails = [[p["normalized_mean"] for p in r["curve"][len(r["curve"]) // 2:]] for r in runs]
     within = [np.var(t, ddof=1) for t in tails if len(t) > 1]
     spread = float(np.sqrt(np.mean(within))) if within else float("nan")
     return max(spread, float(np.std(lasts, ddof=1))) if len(runs) == 2 else spread
 
 
-def gap_noise(runs: list[dict], dataset: str, seeds: list[int]) -> float:
-    """One standard error of mean(DRDT3 last) - mean(DT last) over ``seeds`` (see :func:`run_spread`)."""
+def gap_noise(runs: list[dict], dataset: str, seeds: list[int], value=last_score) -> float:
+    """One standard error of mean(DRDT3 value) - mean(DT value) over ``seeds`` (see :func:`run_spread`)."""
     n = len(seeds)
-    spread = {a: run_spread([r for r in _per_seed(runs, a, dataset) if r["seed"] in seeds]) for a in ("drdt3", "dt")}
+    spread = {a: run_spread([r for r in _per_seed(runs, a, dataset) if r["seed"] in seeds], value)
+              for a in ("drdt3", "dt")}
     return float(np.sqrt(sum(s**2 / n for s in spread.values())))
 
 
@@ -404,24 +411,23 @@ def write_report(runs: list[dict], grid: str) -> None:
     if "dt" in algos and "drdt3" in algos:
         lines += ["## The goal: DRDT3 (paper recipe) minus DT, per dataset (issue 11: >= +10 on medium and "
                   "medium-replay, mean of 3 seeds, last checkpoint; >= 0 on medium-expert)", "",
-                  f"| dataset | seeds (both) | last | best | mean of last {tail} | noise of the last-checkpoint gap |",
-                  "|---|---|---|---|---|---|"]
+                  f"| dataset | seeds (both) | last ± SE | best ± SE | mean of last {tail} ± SE |",
+                  "|---|---|---|---|---|"]
         for ds in datasets:
             seeds = sorted({r["seed"] for r in _per_seed(sel, "dt", ds)} & {r["seed"] for r in _per_seed(sel, "drdt3", ds)})
             if not seeds:
                 continue
 
-            def gap(value, ds: str = ds, seeds: list = seeds) -> float:
+            def gap(value, ds: str = ds, seeds: list = seeds) -> str:
                 per = {a: [value(r) for r in _per_seed(sel, a, ds) if r["seed"] in seeds] for a in ("drdt3", "dt")}
-                return float(np.mean(per["drdt3"]) - np.mean(per["dt"]))
+                noise = gap_noise(sel, ds, seeds, value)
+                return f"{np.mean(per['drdt3']) - np.mean(per['dt']):+.1f}" + (f" ± {noise:.1f}" if np.isfinite(noise) else "")
 
-            lines.append(f"| {ds} | {len(seeds)} | {gap(lambda r: r['normalized_mean']):+.1f} | "
-                         f"{gap(lambda r: r['best_normalized_mean']):+.1f} | "
-                         f"{gap(lambda r: float(np.mean([p['normalized_mean'] for p in r['curve'][-tail:]]))):+.1f} | "
-                         + (f"± {noise:.1f} |" if np.isfinite(noise := gap_noise(sel, ds, seeds)) else "— |"))
-        lines += ["", "Noise: one standard error of the last-checkpoint gap at this many seeds, "
-                  "sqrt(s_DRDT3^2 / n + s_DT^2 / n), where s is the spread of one run's last-checkpoint score. "
-                  "With 3+ seeds s is the seeds' sample std; with fewer it is the larger of the seeds' std (2 "
+            lines.append(f"| {ds} | {len(seeds)} | {gap(last_score)} | {gap(lambda r: r['best_normalized_mean'])} | "
+                         f"{gap(lambda r: float(np.mean([p['normalized_mean'] for p in r['curve'][-tail:]])))} |")
+        lines += ["", "SE: one standard error of the gap at this many seeds, sqrt(s_DRDT3^2 / n + s_DT^2 / n), "
+                  "where s is the spread of one run's score. With 3+ seeds s is the seeds' sample std (for each "
+                  "column); with fewer, for the last checkpoint only, it is the larger of the seeds' std (2 "
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
                   "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
                   "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]

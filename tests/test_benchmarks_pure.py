@@ -124,6 +124,11 @@ def test_gap_noise_from_seeds_or_from_the_curves(study):
     assert study.gap_noise(one, "hopper-medium", [0]) == pytest.approx(expected)
     # runs of other seeds are left out
     assert study.gap_noise(one + [study_run("dt", 1, 0, [0, 0, 0, 0, 500, 1000])], "hopper-medium", [0]) == pytest.approx(expected)
+    # another score (here each run's best evaluation): from the seeds' spread of that score; no lower bound below 3 seeds
+    best = lambda r: max(p["normalized_mean"] for p in r["curve"])  # noqa: E731
+    expected = np.sqrt(np.var([40, 50, 60], ddof=1) / 3 + np.var([30, 30, 36], ddof=1) / 3)  # best = last here
+    assert study.gap_noise(three, "hopper-medium", [0, 1, 2], best) == pytest.approx(expected)
+    assert np.isnan(study.gap_noise(one, "hopper-medium", [0], best))
 
 
 def test_second_half_trend_is_the_slope_of_the_later_evaluations(study):
