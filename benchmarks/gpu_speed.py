@@ -12,13 +12,17 @@ pinned memory, forward, backward, clip, AdamW. Every (model, batch) configuratio
 ``--rounds`` rounds that alternate configurations; a cell is the best round's mean wall time per step
 over ``--iters`` steps between two ``torch.cuda.synchronize()`` calls, with the host's CPU time per step
 beside it (how much of the step the Python side costs), the compile time of the first steps and the
-peak GPU memory. The table gives each configuration's speed-up over the fp32 eager step of the same
-model and batch (issue 10's target on CPU: >= 3x). Results are written after every round, so a run cut
-short still leaves its rows.
+GPU memory the configuration added (its weights, gradients, optimizer state and its steps' peak). The
+table gives each configuration's speed-up over the fp32 eager step of the same model and batch (issue
+10's target on CPU: >= 3x), and the precision each model really trains in (``bf16`` falls back to fp32
+where the device lacks it). Results are written after every build and every round, so a run cut short
+still leaves what it measured.
 
 Usage (on the GPU machine; ``--device cpu`` is a smoke test)::
 
-    python benchmarks/gpu_speed.py [--batch-sizes 256 2048] [--iters 50] [--rounds 3] [--out results/gpu_speed.json]
+    python benchmarks/gpu_speed.py [--batch-sizes 256 2048] [--iters 50] [--rounds 3] [--out gpu_speed.json]
+
+(default ``--out``: ``results/gpu_speed.json`` on a GPU, ``/tmp/gpu_speed.json`` with ``--device cpu``)
 """
 
 from __future__ import annotations
@@ -98,15 +102,16 @@ def to_markdown(result: dict) -> str:
              f"{LENGTH} steps), embed 128, 1 layer, K=6, dropout 0.1; best of {result['rounds_done']} rounds of "
              f"{result['iters']} steps (`benchmarks/gpu_speed.py`). Speed-up: over the fp32 eager step of the same "
              "model and batch.", "",
-             "| model | batch | precision | compile | ms / step | host CPU ms / step | speed-up | samples / s | "
-             "first 3 steps (s) | peak GPU memory (MiB) |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "| model | batch | precision (trains in) | compile | ms / step | host CPU ms / step | speed-up | "
+             "samples / s | first 3 steps (s) | GPU memory (MiB) |", "|---|---|---|---|---|---|---|---|---|---|"]
     cells = result["cells"]
     for cell in cells.values():
         base = cells.get(f"{cell['model']}@{cell['batch']}/fp32/eager")
         best = min(cell["wall_s"]) if cell["wall_s"] else float("nan")
         cpu = cell["cpu_s"][int(np.argmin(cell["wall_s"]))] if cell["wall_s"] else float("nan")
         speed = min(base["wall_s"]) / best if base and base["wall_s"] and cell["wall_s"] else float("nan")
-        lines.append(f"| {cell['model']} | {cell['batch']} | {cell['precision']} | {cell['compile']} | {1000 * best:.2f} | "
+        lines.append(f"| {cell['model']} | {cell['batch']} | {cell['precision']} ({cell.get('trains_in', '?')}) | "
+                     f"{cell['compile']} | {1000 * best:.2f} | "
                      f"{1000 * cpu:.2f} | {speed:.2f}x | {cell['batch'] / best:.0f} | {cell['warmup_s']:.1f} | "
                      f"{cell['peak_mib']:.0f} |")
     return "\n".join(lines) + "\n"
@@ -119,7 +124,7 @@ def main() -> None:
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[256, 2048])
     parser.add_argument("--iters", type=int, default=50)
     parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "gpu_speed.json")
+    parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
 
     import torch as th
@@ -127,6 +132,14 @@ def main() -> None:
     cuda = args.device.startswith("cuda")
     if cuda and not th.cuda.is_available():
         raise SystemExit("--device cuda: this machine has no CUDA GPU (use --device cpu for a smoke test)")
+    if args.out is None:  # a CPU smoke test never overwrites the committed GPU results
+        args.out = ROOT / "results" / "gpu_speed.json" if cuda else Path("/tmp/gpu_speed.json")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+
+    def write() -> None:
+        args.out.write_text(json.dumps(result, indent=1))
+        args.out.with_suffix(".md").write_text(to_markdown(result))
+
     buffer, env = hopper_shaped_buffer()
     result = {"device": args.device, "device_name": th.cuda.get_device_name() if cuda else platform.processor() or "cpu",
               "torch": th.__version__, "python": platform.python_version(), "iters": args.iters, "rounds_done": 0,
@@ -136,25 +149,27 @@ def main() -> None:
         for batch in args.batch_sizes:
             for precision, compile in CONFIGS:
                 key = f"{name}@{batch}/{precision}/{'compiled' if compile else 'eager'}"
-                model = make_model(name, batch, precision, compile, buffer, env, args.device)
+                held = th.cuda.memory_allocated() if cuda else 0  # what the models built before hold
                 if cuda:
                     th.cuda.reset_peak_memory_stats()
+                model = make_model(name, batch, precision, compile, buffer, env, args.device)
                 t0 = time.perf_counter()
                 time_steps(model, buffer, 3, args.device)  # compiles (compile=True), warms the allocator
-                result["cells"][key] = {"model": name, "batch": batch, "precision": precision, "compile": compile,
-                                        "warmup_s": time.perf_counter() - t0, "wall_s": [], "cpu_s": [],
-                                        "peak_mib": th.cuda.max_memory_allocated() / 2**20 if cuda else 0.0}
+                result["cells"][key] = {
+                    "model": name, "batch": batch, "precision": precision, "compile": compile,
+                    "trains_in": "bf16" if model._amp_dtype is not None else "fp32",
+                    "warmup_s": time.perf_counter() - t0, "wall_s": [], "cpu_s": [],
+                    "peak_mib": (th.cuda.max_memory_allocated() - held) / 2**20 if cuda else 0.0}
                 models[key] = model
+                write()
                 print(f"built {key}: first 3 steps {result['cells'][key]['warmup_s']:.1f} s", flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     for rnd in range(args.rounds):
         for key, model in models.items():
             wall, cpu = time_steps(model, buffer, args.iters, args.device)
             result["cells"][key]["wall_s"].append(wall)
             result["cells"][key]["cpu_s"].append(cpu)
         result["rounds_done"] = rnd + 1
-        args.out.write_text(json.dumps(result, indent=1))
-        args.out.with_suffix(".md").write_text(to_markdown(result))
+        write()
         print(f"round {rnd + 1}: " + ", ".join(f"{k} {1000 * c['wall_s'][-1]:.1f} ms" for k, c in result["cells"].items()),
               flush=True)
     print(to_markdown(result))

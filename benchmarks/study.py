@@ -350,11 +350,11 @@ def gap_noise(runs: list[dict], dataset: str, seeds: list[int], value=last_score
 
 
 def second_half_trend(run: dict) -> tuple[float, float | None]:
-    """Is the run still improving? The least-squares slope of its normalised score over the evaluations of
-    the second half of training (steps >= half the last step), in points per 10,000 steps, and its coarse
-    action MSE at the last evaluation over the one at the start of that half (None without MSEs)."""
-    half = run["curve"][-1]["step"] / 2
-    tail = [p for p in run["curve"] if p["step"] >= half]
+    """Is the run still improving? The least-squares slope of its normalised score over the second half of
+    its evaluations (the same half :func:`run_spread` reads: ``curve[len // 2:]``), in points per 10,000
+    steps, and its coarse action MSE at the last evaluation over the one at the start of that half (None
+    without MSEs)."""
+    tail = run["curve"][len(run["curve"]) // 2:]
     steps = np.array([p["step"] for p in tail], dtype=float)
     scores = np.array([p["normalized_mean"] for p in tail], dtype=float)
     slope = float(np.polyfit(steps / 10_000, scores, 1)[0]) if len(tail) > 1 else float("nan")
@@ -431,8 +431,9 @@ def write_report(runs: list[dict], grid: str) -> None:
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
                   "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
                   "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]
-    half = cfg["steps"] // 2
-    lines += [f"## Are the curves still rising? (the second half of training, steps {half}-{cfg['steps']})", "",
+    n_evals = cfg["steps"] // cfg["eval_every"]
+    half = (n_evals // 2 + 1) * cfg["eval_every"]  # the step of curve[len // 2], evaluations every eval_every
+    lines += [f"## Are the curves still rising? (the second half of the evaluations, steps {half}-{cfg['steps']})", "",
               "Slope: the least-squares slope of the normalised score over that half's evaluations, in points per "
               "10,000 steps, mean ± standard error over seeds (one seed: its own slope); a slope inside ±2 SE is "
               "flat. Fit: the coarse action MSE on the fixed windows at the end over the one at the half "

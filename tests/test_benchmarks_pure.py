@@ -126,23 +126,24 @@ def test_gap_noise_from_seeds_or_from_the_curves(study):
     assert study.gap_noise(one + [study_run("dt", 1, 0, [0, 0, 0, 0, 500, 1000])], "hopper-medium", [0]) == pytest.approx(expected)
     # another score (here each run's best evaluation): from the seeds' spread of that score; no lower bound below 3 seeds
     best = lambda r: max(p["normalized_mean"] for p in r["curve"])  # noqa: E731
-    expected = np.sqrt(np.var([40, 50, 60], ddof=1) / 3 + np.var([30, 30, 36], ddof=1) / 3)  # best = last here
-    assert study.gap_noise(three, "hopper-medium", [0, 1, 2], best) == pytest.approx(expected)
+    peaked = [study_run(a, s, last, [last + 7 * s * s, last]) for a, lasts in (("drdt3", (40, 50, 60)),
+              ("dt", (30, 30, 36))) for s, last in enumerate(lasts)]  # bests 40, 57, 88 and 30, 37, 64
+    expected = np.sqrt(np.var([40, 57, 88], ddof=1) / 3 + np.var([30, 37, 64], ddof=1) / 3)
+    assert study.gap_noise(peaked, "hopper-medium", [0, 1, 2], best) == pytest.approx(expected)
     assert np.isnan(study.gap_noise(one, "hopper-medium", [0], best))
 
 
 def test_second_half_trend_is_the_slope_of_the_later_evaluations(study):
-    """A curve that falls, then rises by 3 points per 2000 steps from its middle on: slope 15 per 10k steps,
-    whatever came before; the fit ratio compares the coarse MSE at the last evaluation with the one at the
-    half."""
-    run = study_run("dt", 0, 0, [90, 80, 70, 60, 50, 10, 13, 16, 19, 22])  # steps 2000..20000; half = 10000
-    for point, mse in zip(run["curve"], [0.9, 0.8, 0.7, 0.6, 0.08, 0.07, 0.06, 0.05, 0.04, 0.02]):
+    """A curve that falls, then rises by 3 points per 2000 steps over its second half (evaluations 6-10,
+    steps 12000-20000): slope 15 per 10k steps, whatever came before; the fit ratio compares the coarse MSE
+    at the last evaluation with the one at the start of that half."""
+    run = study_run("dt", 0, 0, [90, 80, 70, 60, 50, 10, 13, 16, 19, 22])  # steps 2000..20000
+    for point, mse in zip(run["curve"], [0.9, 0.8, 0.7, 0.6, 0.5, 0.08, 0.07, 0.06, 0.05, 0.02]):
         point["coarse_mse"] = mse
-    run["curve"][4]["normalized_mean"] = 7  # step 10000 belongs to the second half: 7, 10, ..., 22
     slope, fit = study.second_half_trend(run)
     assert slope == pytest.approx(15.0)
     assert fit == pytest.approx(0.02 / 0.08)
-    del run["curve"][4]["coarse_mse"]
+    del run["curve"][5]["coarse_mse"]
     assert study.second_half_trend(run)[1] is None
 
 
@@ -200,6 +201,7 @@ def test_gpu_speed_table_gives_the_speed_up_over_fp32_eager_of_the_same_model_an
 
     def cell(model, batch, precision, compile, walls):
         return {"model": model, "batch": batch, "precision": precision, "compile": compile, "warmup_s": 1.0,
+                "trains_in": "fp32" if model == "DRDT3" else precision,
                 "wall_s": walls, "cpu_s": [w / 2 for w in walls], "peak_mib": 10.0}
 
     result = {"device_name": "test GPU", "torch": "x", "python": "y", "iters": 5, "rounds_done": 2, "cells": {
@@ -209,7 +211,7 @@ def test_gpu_speed_table_gives_the_speed_up_over_fp32_eager_of_the_same_model_an
     }}
     rows = [line.split(" | ") for line in module.to_markdown(result).splitlines() if line.startswith(("| DT ", "| DRDT3 "))]
     by_key = {(r[0].strip("| "), r[2], r[3]): r for r in rows}
-    compiled = by_key[("DT", "bf16", "True")]
+    compiled = by_key[("DT", "bf16 (bf16)", "True")]
     assert compiled[4] == "4.00" and compiled[5] == "2.00"  # best round's ms, and that round's host CPU ms
     assert compiled[6] == f"{0.020 / 0.004:.2f}x"  # DT's fp32 eager best over this best, not DRDT3's
-    assert by_key[("DRDT3", "fp32", "False")][6] == "1.00x"
+    assert by_key[("DRDT3", "fp32 (fp32)", "False")][6] == "1.00x"

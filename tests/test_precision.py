@@ -109,7 +109,7 @@ def test_unsupported_bf16_warns_and_trains_in_fp32(monkeypatch):
         model.learn(3)
     assert sum("precision='bf16'" in str(w.message) for w in record) == 1  # once, not once per rebuild
     assert model._amp_dtype is None
-    assert not th.is_autocast_enabled("cpu")
+    assert not th.is_autocast_enabled(th.device(DEVICE).type)
     assert np.isfinite(float(model.train_step(model._get_buffer())["loss"]))
     assert model.precision == "bf16"  # what the user asked stays the setting (another machine may have it)
 
