@@ -30,12 +30,17 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT))
+
+from train_speed import make_model  # noqa: E402  (the benchmark's model size, shared with train_speed.py)
+
 MODELS = ("DT", "DT3", "DRDT3")
 CONFIGS = (("fp32", False), ("bf16", False), ("bf16", True))
 OBS, ACT, EPISODES, LENGTH = 11, 3, 200, 1000
@@ -65,18 +70,6 @@ def hopper_shaped_buffer(seed: int = 0):
                      rewards=rng.uniform(0, 4, LENGTH).astype(np.float32)) for _ in range(EPISODES)]
     env = HopperShaped()
     return TrajectoryBuffer.from_episodes(episodes, env.observation_space, env.action_space), env
-
-
-def make_model(name: str, batch_size: int, precision: str, compile: bool, buffer, env, device: str):
-    import sb3_drdt3
-
-    model = getattr(sb3_drdt3, name)(
-        "MlpSeqPolicy", env, dataset=buffer, batch_size=batch_size, context_len=6, learning_rate=3e-4,
-        warmup_steps=100, seed=0, target_return=3600, device=device, precision=precision, compile=compile,
-        policy_kwargs=dict(embed_dim=128, n_layers=1, dropout=0.1),
-    )
-    model.setup_dataset()
-    return model
 
 
 def synchronize(device: str) -> None:

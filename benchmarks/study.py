@@ -431,8 +431,7 @@ def write_report(runs: list[dict], grid: str) -> None:
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
                   "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
                   "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]
-    n_evals = cfg["steps"] // cfg["eval_every"]
-    half = (n_evals // 2 + 1) * cfg["eval_every"]  # the step of curve[len // 2], evaluations every eval_every
+    half = r0["curve"][len(r0["curve"]) // 2]["step"]  # where second_half_trend's half starts
     lines += [f"## Are the curves still rising? (the second half of the evaluations, steps {half}-{cfg['steps']})", "",
               "Slope: the least-squares slope of the normalised score over that half's evaluations, in points per "
               "10,000 steps, mean ± standard error over seeds (one seed: its own slope); a slope inside ±2 SE is "

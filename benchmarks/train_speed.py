@@ -36,14 +36,15 @@ DATASET = "d4rl-local/hopper/medium-v0"
 MODELS = ("DT", "DT3", "DRDT3")
 
 
-def make_model(name: str, batch_size: int, precision: str, compile: bool, buffer):
+def make_model(name: str, batch_size: int, precision: str, compile: bool, buffer, env=None, device: str = "cpu"):
+    """The benchmark's model of ``name`` on ``buffer``; ``env`` defaults to Hopper-v5 (needs MuJoCo)."""
     import gymnasium as gym
 
     import sb3_drdt3
 
     model = getattr(sb3_drdt3, name)(
-        "MlpSeqPolicy", gym.make("Hopper-v5"), dataset=buffer, batch_size=batch_size, context_len=6,
-        learning_rate=3e-4, warmup_steps=100, seed=0, target_return=3600, device="cpu",
+        "MlpSeqPolicy", env if env is not None else gym.make("Hopper-v5"), dataset=buffer, batch_size=batch_size,
+        context_len=6, learning_rate=3e-4, warmup_steps=100, seed=0, target_return=3600, device=device,
         precision=precision, compile=compile, policy_kwargs=dict(embed_dim=128, n_layers=1, dropout=0.1),
     )
     model.setup_dataset() if hasattr(model, "setup_dataset") else model._init_from_buffer(buffer)
