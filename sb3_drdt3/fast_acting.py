@@ -9,7 +9,10 @@ function as :meth:`sb3_drdt3.policies.SeqPolicy.act` (which stays the reference,
 * functional ops on weights prepared once per parameter version (pre-transposed for ``addmm``;
   the three token embeddings fused into one block-diagonal matmul; the adaLN modulations of all
   refiner layers in one matmul, ``1 + scale`` folded into the bias; the refiner's step embedding
-  through the condition MLP's first layer precomputed);
+  through the condition MLP's first layer precomputed; TTT's ``k W0 + b0``, ``q W0 + b0`` and the
+  affine part of its inner gradient as extra columns of one input matmul, since its Q/K/V
+  projections are linear; each reverse step's ``sqrt(1/abar - 1)`` folded into the refiner's final
+  layer; for one env, adaLN's modulation applied as LayerNorm's own affine);
 * the masks (attention, TTT's inner learning-rate mask and token scales) prepared once per
   pattern of window lengths;
 * the input preprocessing in numpy (the same float32 arithmetic as the torch path).
@@ -145,15 +148,31 @@ class FastActor:
                     "proj_w": _t(block.mlp.c_proj), "proj_b": block.mlp.c_proj.bias.detach()}
         assert isinstance(block, AttentionTTTBlock)
         ttt = block.ttt
+        D, H, d = ttt.d_model, ttt.n_heads, ttt.head_dim
+        # One matmul gives every per-token input of the inner loop: theta_Q/K/V are linear (no bias), so
+        # k W0 + b0 = x (theta_K W0) + b0 (and the same for q), and the affine pieces of the loss's
+        # gradient fold into the columns too (see _ttt).
+        Wq, Wk, Wv = (w.detach().t().reshape(D, H, d) for w in ttt.qkv_proj.weight.chunk(3, dim=0))  # (in, H, d)
+        W0, b0 = ttt.W0.detach(), ttt.b0.detach().reshape(H, d)
+        zk, zq = th.einsum("ihd,hde->ihe", Wk, W0), th.einsum("ihd,hde->ihe", Wq, W0)
+        zeros = th.zeros(H, d, dtype=b0.dtype, device=b0.device)
+        if ttt.inner == "ln_residual":
+            w, b = ttt.ttt_norm_weight.detach().reshape(H, d), ttt.ttt_norm_bias.detach().reshape(H, d)
+            # [q | k | w (b - (v - k)) | k W0 + b0 | q W0 + b0 | q + b]
+            blocks = [(Wq, zeros), (Wk, zeros), (-(Wv - Wk) * w, w * b), (zk, b0), (zq, b0), (Wq, b)]
+        else:
+            blocks = [(Wq, zeros), (Wk, zeros), (zk - Wv, b0), (zq, b0)]  # [q | k | k W0 + b0 - v | q W0 + b0]
         prepared = {
             "kind": "ttt", "attn": self._prepare_attention(block.attn), "ln_1": _ln(block.ln_1), "ln_2": _ln(block.ln_2),
-            "lr_w": ttt.lr_weight.detach().t().contiguous(), "lr_b": ttt.lr_bias.detach(), "qkv_w": _t(ttt.qkv_proj),
-            "W0": ttt.W0.detach(), "b0": ttt.b0.detach(), "o_w": _t(ttt.o_proj), "post_norm": _ln(ttt.post_norm),
-            "heads": ttt.n_heads, "token_idx": ttt.learnable_token_idx.detach(), "lr_scale": ttt.base_lr / ttt.head_dim,
+            "lr_w": ttt.lr_weight.detach().t().contiguous(), "lr_b": ttt.lr_bias.detach(),
+            "in_w": th.cat([m.reshape(D, D) for m, _ in blocks], dim=1).contiguous(),
+            "in_b": th.cat([v.reshape(D) for _, v in blocks]), "n_in": len(blocks),
+            "o_w": _t(ttt.o_proj), "post_norm": _ln(ttt.post_norm),
+            "heads": H, "token_idx": ttt.learnable_token_idx.detach(), "lr_scale": ttt.base_lr / ttt.head_dim,
             "ln_residual": ttt.inner == "ln_residual",
         }
         if ttt.inner == "ln_residual":
-            prepared["norm_w"], prepared["norm_b"] = ttt.ttt_norm_weight.detach(), ttt.ttt_norm_bias.detach()
+            prepared["norm_w"], prepared["norm_w2"] = ttt.ttt_norm_weight.detach(), ttt.ttt_norm_weight.detach().square()
         return prepared
 
     def _prepare_refiner(self, refiner: Any) -> None:
@@ -182,7 +201,9 @@ class FastActor:
             (isinstance(b.mlp, GatedMLP), _t(b.mlp.fc_in), b.mlp.fc_in.bias.detach(), _t(b.mlp.fc_out),
              b.mlp.fc_out.bias.detach()) for b in model.blocks
         ]
-        self.final_w, self.final_b = _t(model.final.linear), model.final.linear.bias.detach()
+        # The reverse step's sqrt(1/abar - 1) eps, folded into the final layer per step: -sqrt(1/abar - 1) (y W + b).
+        final_w, final_b = _t(model.final.linear), model.final.linear.bias.detach()
+        self.final_scaled = [(final_w * -coefs[1], final_b * -coefs[1]) for coefs in refiner._reverse_coefs]
         self.reverse_coefs = refiner._reverse_coefs
         self.n_steps, self.clip_denoised, self.act_dim = refiner.n_steps, refiner.clip_denoised, refiner.act_dim
 
@@ -279,23 +300,24 @@ class FastActor:
         d = D // H
         lr_mask, scale_lower = masks[("ttt", id(p))]
         lr = th.sigmoid(th.addmm(p["lr_b"], x, p["lr_w"])).view(n, L, H).transpose(1, 2) * lr_mask  # (n,H,L)
-        q, k, v = th.mm(x, p["qkv_w"]).view(n, L, 3, H, d).permute(2, 0, 3, 1, 4).unbind(0)  # (n,H,L,d)
-        W0, b0 = p["W0"], p["b0"]
-        z = th.matmul(k, W0) + b0
+        # each (n,H,L,d); see _prepare_block for what the columns hold
+        inputs = th.addmm(p["in_b"], x, p["in_w"]).view(n, L, p["n_in"], H, d).permute(2, 0, 3, 1, 4).unbind(0)
+        eta = scale_lower * lr[:, :, None, :]  # (n,H,L,L): token_scale_i * lr_j for j <= i
         if p["ln_residual"]:
-            # gradient of 0.5 ||LN(z) - (v - k)||^2 w.r.t. z, in closed form (ttt._layer_norm_l2_grad)
-            weight, bias = p["norm_w"], p["norm_b"]
-            z_hat, _, rstd = th.native_layer_norm(z, (d,), None, None, 1e-6)
-            g = th.addcmul(bias - (v - k), weight, z_hat).mul_(weight)
+            q, k, affine, zk, zq, q_b = inputs
+            # gradient of 0.5 ||LN(z) - (v - k)||^2 w.r.t. z = k W0 + b0, in closed form (ttt._layer_norm_l2_grad):
+            # g = (w z_hat + b - (v - k)) w = w^2 z_hat + affine
+            z_hat, _, rstd = th.native_layer_norm(zk, (d,), None, None, 1e-6)
+            g = th.addcmul(affine, p["norm_w2"], z_hat)
             m1 = g.mean(dim=-1, keepdim=True)
             m2 = (g * z_hat).mean(dim=-1, keepdim=True)
             grad = th.addcmul(g.sub_(m1), z_hat, m2, value=-1.0).mul_(rstd)
         else:
-            grad = z - v
-        eta = scale_lower * lr[:, :, None, :]  # (n,H,L,L): token_scale_i * lr_j for j <= i
-        z = th.matmul(q, W0).add_(b0).sub_((eta * (q @ k.transpose(-1, -2) + 1.0)) @ grad)
+            q, k, grad, zq = inputs
+        # z_i = q_i W0 + b0 - sum_j eta_ij (q_i . k_j + 1) grad_j
+        z = th.sub(zq, th.addcmul(eta, eta, q @ k.transpose(-1, -2)) @ grad)
         if p["ln_residual"]:
-            z = th.addcmul(q + p["norm_b"], p["norm_w"], F.layer_norm(z, (d,), eps=1e-6))
+            z = th.addcmul(q_b, p["norm_w"], F.layer_norm(z, (d,), eps=1e-6))
         z = z.transpose(1, 2).reshape(n * L, D)
         return th.mm(F.layer_norm(z, *p["post_norm"]), p["o_w"])
 
@@ -305,34 +327,43 @@ class FastActor:
         c = F.silu(self.cond_step + th.mm(condition, self.cond_w))  # (N, B, H)
         H = c.shape[-1]
         c = th.addmm(self.cond2_b, c.view(N * B, H), self.cond2_w)
-        mods = th.addmm(self.mod_b, F.silu(c), self.mod_w).view(N, B, self.mod_parts, H).permute(0, 2, 1, 3).unbind(0)
+        mods = th.addmm(self.mod_b, F.silu(c), self.mod_w)  # (N*B, P*H): step-major, then row
+        P = self.mod_parts
+        # parts[idx * P + j]: modulation j of step idx, (H,) for one row (LayerNorm's own affine takes it), else (B, H)
+        parts = (mods.view(N * P, H) if B == 1 else mods.view(N, B, P, H).transpose(1, 2).reshape(N * P, B, H)).unbind(0)
         if deterministic:
             a = None
         else:
             z = th.randn((N, B, A), device=condition.device, dtype=condition.dtype)
             a = z[0]
         for idx in reversed(range(N)):
-            recip, recipm1, coef1, coef2, std = self.reverse_coefs[idx]
-            parts = mods[idx].unbind(0)
+            recip, _, coef1, coef2, std = self.reverse_coefs[idx]
+            mod = parts[idx * P : (idx + 1) * P]
             h = self.x_b.expand(B, H) if a is None else th.addmm(self.x_b, a, self.x_w)
             for j, (gated, w_in, b_in, w_out, b_out) in enumerate(self.ref_blocks):
-                shift, scale, gate = parts[3 * j : 3 * j + 3]
-                u = th.addmm(b_in, th.addcmul(shift, F.layer_norm(h, (H,), eps=1e-6), scale), w_in)
+                shift, scale, gate = mod[3 * j : 3 * j + 3]
+                u = th.addmm(b_in, _modulated_norm(h, shift, scale), w_in)
                 if gated:
                     left, right = u.chunk(2, dim=-1)
                     u = F.gelu(left).mul_(right)
                 else:
                     u = F.gelu(u)
                 h = th.addcmul(h, gate, th.addmm(b_out, u, w_out))
-            shift, scale = parts[-2:]
-            eps = th.addmm(self.final_b, th.addcmul(shift, F.layer_norm(h, (H,), eps=1e-6), scale), self.final_w)
-            if a is None:
-                a = th.zeros_like(eps)
-            a0 = th.add(a, eps, alpha=-recipm1 / recip).mul_(recip)
+            # a0 = sqrt(1/abar) a - sqrt(1/abar - 1) eps, eps = y W + b (the scaled final layer: _prepare_refiner)
+            final_w, final_b = self.final_scaled[idx]
+            y = _modulated_norm(h, mod[-2], mod[-1])
+            a0 = th.addmm(final_b if a is None else th.add(final_b, a, alpha=recip), y, final_w)
             if self.clip_denoised:
                 a0 = a0.clamp_(-1.0, 1.0)
-            a = th.add(a0.mul_(coef1), a, alpha=coef2)
+            a = a0.mul_(coef1) if a is None else th.add(a0.mul_(coef1), a, alpha=coef2)  # posterior mean
             if idx > 0 and not deterministic:
                 a = a.add_(z[idx], alpha=std)
         return a.clamp(-1.0, 1.0)
 
+
+def _modulated_norm(h: th.Tensor, shift: th.Tensor, scale: th.Tensor) -> th.Tensor:
+    """adaLN's ``LN(h) * (1 + scale) + shift`` of h ``(B, H)``; the modulations are ``(B, H)``, or ``(H,)`` for one
+    row (then LayerNorm's own affine applies them: one op). ``scale`` holds ``1 + scale`` already."""
+    if shift.dim() == 1:
+        return F.layer_norm(h, h.shape[-1:], scale, shift, eps=1e-6)
+    return th.addcmul(shift, F.layer_norm(h, h.shape[-1:], eps=1e-6), scale)
