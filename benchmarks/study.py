@@ -112,7 +112,8 @@ GRIDS: dict[str, dict] = {
         # priority order: seed 0 on hopper-medium (the models, the options that may explain the gap, the
         # cheap baselines); then the goal's clauses in turn: DRDT3 vs DT at 3 seeds on medium and
         # medium-replay, DRDT3 vs DT on medium-expert, DT3 vs DT at 3 seeds; then the cheap baselines on
-        # the other datasets, DT3's loss ablation, d3rlpy's DT and the variants' seeds
+        # the other datasets and at 3 seeds (the seeds 0-2 on medium and medium-replay for every
+        # algorithm but d3rlpy's), d3rlpy's DT, DT3's loss ablation and the variants' seeds
         *[(a, _HM, 0) for a in ("dt", "drdt3", "dt3", "drdt3_stopgrad", "drdt3_state", "bc", "d3rlpy_iql")],
         *[(a, _HMR, 0) for a in ("dt", "drdt3")],
         *[(a, ds, s) for s in (1, 2) for ds in (_HM, _HMR) for a in ("dt", "drdt3")],
@@ -120,9 +121,10 @@ GRIDS: dict[str, dict] = {
         ("dt3", _HMR, 0),
         *[(a, ds, s) for s in (1, 2) for ds in (_HM, _HMR) for a in ("dt3",)],
         *[(a, ds, 0) for ds in (_HMR, _HME) for a in ("bc", "d3rlpy_iql")],
+        *[("bc", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
         ("dt3", _HME, 0),
-        ("dt3_l2", _HM, 0),
         *[(a, ds, 0) for ds in (_HM, _HMR, _HME) for a in ("d3rlpy_dt",)],
+        ("dt3_l2", _HM, 0),
         *[(a, _HM, s) for s in (1, 2) for a in ("drdt3_stopgrad", "drdt3_state")],
         *[(a, _HM, 0) for a in ("drdt3_hidden", "drdt3_fp32")],
     ]),
