@@ -124,8 +124,12 @@ GRIDS: dict[str, dict] = {
         *[("bc", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
         ("dt3", _HME, 0),
         *[(a, ds, 0) for ds in (_HM, _HMR, _HME) for a in ("d3rlpy_dt",)],
+        # the "best variant from step 2" at 3 seeds: by the goal's measure (seed 0 on medium, last
+        # checkpoint and mean of the last 3) the refiner that sees the state
+        *[("drdt3_state", _HM, s) for s in (1, 2)],
+        *[("drdt3_state", _HMR, s) for s in (0, 1, 2)],
         ("dt3_l2", _HM, 0),
-        *[(a, _HM, s) for s in (1, 2) for a in ("drdt3_stopgrad", "drdt3_state")],
+        *[("drdt3_stopgrad", _HM, s) for s in (1, 2)],
         *[(a, _HM, 0) for a in ("drdt3_hidden", "drdt3_fp32")],
     ]),
 }
