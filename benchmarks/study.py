@@ -368,6 +368,52 @@ def second_half_trend(run: dict) -> tuple[float, float | None]:
     return slope, (mse[1] / mse[0] if None not in mse else None)
 
 
+# The path from DT to DRDT3, one ingredient per rung: (label, algorithm, the run's score, its action MSE).
+LADDER = (
+    ("DT: GPT-2 block, MSE on the action", "dt", last_score, lambda r: r["curve"][-1].get("coarse_mse")),
+    ("DT3: the Attention-TTT block and the paper's L1 loss instead", "dt3", last_score,
+     lambda r: r["curve"][-1].get("coarse_mse")),
+    ("DRDT3 acting on its coarse actions: + the diffusion loss, trained jointly into the sequence model", "drdt3",
+     lambda r: r["coarse_only_normalized_mean"], lambda r: r["curve"][-1].get("coarse_mse")),
+    ("DRDT3: + the refiner at acting (deterministic sampler)", "drdt3", last_score,
+     lambda r: r["curve"][-1].get("refined_mse")),
+    ("DRDT3 with the paper's stochastic sampler (Algorithm 2)", "drdt3",
+     lambda r: r["stochastic_normalized_mean"], lambda r: None),
+)
+
+
+def ingredient_ladder(runs: list[dict], dataset: str) -> tuple[list[int], list[dict]]:
+    """The :data:`LADDER` on ``dataset``, over the seeds that DT, DT3 and DRDT3 all have (with the coarse-only
+    and stochastic scores). Per rung: ``label``, ``mean`` score and ``mse`` over those seeds, and ``step``, its
+    mean minus the rung above's, with ``se``, one standard error of that step: paired over seeds where both
+    rungs are the same trained models (DRDT3's three ways of acting), else from the two sets of seeds' spread
+    (sqrt(s1^2 / n + s2^2 / n)); NaN below 2 seeds. Returns ``(seeds, rows)``."""
+    have = [{r["seed"] for r in _per_seed(runs, algo, dataset)
+             if algo != "drdt3" or {"coarse_only_normalized_mean", "stochastic_normalized_mean"} <= r.keys()}
+            for algo in ("dt", "dt3", "drdt3")]
+    seeds = sorted(set.intersection(*have))
+    rows: list[dict] = []
+    previous = None
+    for label, algo, score, mse in LADDER:
+        by_seed = {r["seed"]: r for r in _per_seed(runs, algo, dataset)}
+        values = np.array([score(by_seed[s]) for s in seeds], dtype=float)
+        mses = [m for m in (mse(by_seed[s]) for s in seeds) if m is not None]
+        row = {"label": label, "algo": algo, "values": values, "mean": float(values.mean()) if seeds else float("nan"),
+               "mse": float(np.mean(mses)) if mses else None, "step": None, "se": None}
+        if previous is not None and seeds:
+            row["step"] = row["mean"] - previous["mean"]
+            n = len(seeds)
+            if n < 2:
+                row["se"] = float("nan")
+            elif previous["algo"] == algo:
+                row["se"] = float(np.std(values - previous["values"], ddof=1) / np.sqrt(n))
+            else:
+                row["se"] = float(np.sqrt((np.var(values, ddof=1) + np.var(previous["values"], ddof=1)) / n))
+        rows.append(row)
+        previous = row
+    return seeds, rows
+
+
 def _fmt(values: list[float]) -> str:
     if not values:
         return "—"
@@ -437,6 +483,24 @@ def write_report(runs: list[dict], grid: str) -> None:
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
                   "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
                   "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]
+    ladder = {ds: ingredient_ladder(sel, ds) for ds in datasets}
+    if any(seeds for seeds, _ in ladder.values()):
+        lines += ["## Which ingredient? From DT to DRDT3 one at a time (last checkpoint)", "",
+                  "Each rung adds one ingredient to the one above: mean normalised score over the seeds that DT, DT3 "
+                  "and DRDT3 all have, the step from the rung above ± one standard error (paired over seeds where "
+                  "both rungs are the same trained DRDT3 models, else from the two sets of seeds' spread; a step "
+                  "inside ±2 SE is noise), and the action MSE on the fixed windows (coarse, or refined for the "
+                  "refiner's rung).", "",
+                  "| dataset | seeds | rung | score | step ± SE | action MSE |", "|---|---|---|---|---|---|"]
+        for ds, (seeds, rows) in ladder.items():
+            if not seeds:
+                continue
+            for row in rows:
+                step = "" if row["step"] is None else f"{row['step']:+.1f}" + (
+                    f" ± {row['se']:.1f}" if np.isfinite(row["se"]) else "")
+                mse = "—" if row["mse"] is None else f"{row['mse']:.4f}"
+                lines.append(f"| {ds} | {','.join(map(str, seeds))} | {row['label']} | {row['mean']:.1f} | {step} | {mse} |")
+        lines.append("")
     half = r0["curve"][len(r0["curve"]) // 2]["step"]  # where second_half_trend's half starts
     lines += [f"## Are the curves still rising? (the second half of the evaluations, steps {half}-{cfg['steps']})", "",
               "Slope: the least-squares slope of the normalised score over that half's evaluations, in points per "
