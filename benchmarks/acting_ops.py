@@ -63,6 +63,8 @@ def measure(model, obs, rew, rounds: int, calls: int) -> dict:
         actor = fast_actor(policy)
         paths = {"fast path": lambda: actor(state, True),
                  "module path": lambda: policy.act(*inputs, mask, deterministic=True)}
+        for fn in paths.values():
+            fn()  # warm: prepared weights and this window pattern's masks are built outside the count
         ops = {path: count_ops(fn) for path, fn in paths.items()}
         times: dict[str, list[float]] = {path: [] for path in paths}
         for _ in range(rounds):

@@ -112,8 +112,8 @@ GRIDS: dict[str, dict] = {
         # priority order: seed 0 on hopper-medium (the models, the options that may explain the gap, the
         # cheap baselines); then the goal's clauses in turn: DRDT3 vs DT at 3 seeds on medium and
         # medium-replay, DRDT3 vs DT on medium-expert, DT3 vs DT at 3 seeds; then the cheap baselines on
-        # the other datasets and at 3 seeds (the issue's seeds 0-2 on medium and medium-replay for every
-        # algorithm but d3rlpy's), d3rlpy's DT, DT3's loss ablation and the variants' seeds
+        # the other datasets, BC at 3 seeds (the issue's seeds 0-2 on medium and medium-replay for DT, DT3,
+        # DRDT3, BC and the best variant), d3rlpy's DT, DT3's loss ablation and the variants' seeds
         *[(a, _HM, 0) for a in ("dt", "drdt3", "dt3", "drdt3_stopgrad", "drdt3_state", "bc", "d3rlpy_iql")],
         *[(a, _HMR, 0) for a in ("dt", "drdt3")],
         *[(a, ds, s) for s in (1, 2) for ds in (_HM, _HMR) for a in ("dt", "drdt3")],
@@ -371,9 +371,10 @@ def second_half_trend(run: dict) -> tuple[float, float | None]:
 # The path from DT to DRDT3, one ingredient per rung: (label, algorithm, the run's score, its action MSE).
 LADDER = (
     ("DT: GPT-2 block, MSE on the action", "dt", last_score, lambda r: r["curve"][-1].get("coarse_mse")),
-    ("DT3: the Attention-TTT block and the paper's L1 loss instead", "dt3", last_score,
+    ("DT3: the Attention-TTT block and the paper's L1 loss (summed over action dimensions) instead", "dt3", last_score,
      lambda r: r["curve"][-1].get("coarse_mse")),
-    ("DRDT3 acting on its coarse actions: + the diffusion loss, trained jointly into the sequence model", "drdt3",
+    ("DRDT3 acting on its coarse actions: + the diffusion loss trained jointly into the sequence model (and the "
+     "L1 term weighted zeta = 0.2)", "drdt3",
      lambda r: r["coarse_only_normalized_mean"], lambda r: r["curve"][-1].get("coarse_mse")),
     ("DRDT3: + the refiner at acting (deterministic sampler)", "drdt3", last_score,
      lambda r: r["curve"][-1].get("refined_mse")),
@@ -386,8 +387,10 @@ def ingredient_ladder(runs: list[dict], dataset: str) -> tuple[list[int], list[d
     """The :data:`LADDER` on ``dataset``, over the seeds that DT, DT3 and DRDT3 all have (with the coarse-only
     and stochastic scores). Per rung: ``label``, ``mean`` score and ``mse`` over those seeds, and ``step``, its
     mean minus the rung above's, with ``se``, one standard error of that step: paired over seeds where both
-    rungs are the same trained models (DRDT3's three ways of acting), else from the two sets of seeds' spread
-    (sqrt(s1^2 / n + s2^2 / n)); NaN below 2 seeds. Returns ``(seeds, rows)``."""
+    rungs are the same trained models (DRDT3's three ways of acting), else unpaired on purpose (runs of two
+    algorithms that share a seed are independent trainings) from the two sets of seeds' spread,
+    sqrt(s1^2 / n + s2^2 / n); NaN below 3 seeds, as in :func:`run_spread`. ``mse`` is None unless every seed
+    has one. Returns ``(seeds, rows)``."""
     have = [{r["seed"] for r in _per_seed(runs, algo, dataset)
              if algo != "drdt3" or {"coarse_only_normalized_mean", "stochastic_normalized_mean"} <= r.keys()}
             for algo in ("dt", "dt3", "drdt3")]
@@ -397,13 +400,13 @@ def ingredient_ladder(runs: list[dict], dataset: str) -> tuple[list[int], list[d
     for label, algo, score, mse in LADDER:
         by_seed = {r["seed"]: r for r in _per_seed(runs, algo, dataset)}
         values = np.array([score(by_seed[s]) for s in seeds], dtype=float)
-        mses = [m for m in (mse(by_seed[s]) for s in seeds) if m is not None]
+        mses = [mse(by_seed[s]) for s in seeds]
         row = {"label": label, "algo": algo, "values": values, "mean": float(values.mean()) if seeds else float("nan"),
-               "mse": float(np.mean(mses)) if mses else None, "step": None, "se": None}
+               "mse": float(np.mean(mses)) if mses and None not in mses else None, "step": None, "se": None}
         if previous is not None and seeds:
             row["step"] = row["mean"] - previous["mean"]
             n = len(seeds)
-            if n < 2:
+            if n < 3:
                 row["se"] = float("nan")
             elif previous["algo"] == algo:
                 row["se"] = float(np.std(values - previous["values"], ddof=1) / np.sqrt(n))
@@ -487,10 +490,11 @@ def write_report(runs: list[dict], grid: str) -> None:
     if any(seeds for seeds, _ in ladder.values()):
         lines += ["## Which ingredient? From DT to DRDT3 one at a time (last checkpoint)", "",
                   "Each rung adds one ingredient to the one above: mean normalised score over the seeds that DT, DT3 "
-                  "and DRDT3 all have, the step from the rung above ± one standard error (paired over seeds where "
-                  "both rungs are the same trained DRDT3 models, else from the two sets of seeds' spread; a step "
-                  "inside ±2 SE is noise), and the action MSE on the fixed windows (coarse, or refined for the "
-                  "refiner's rung).", "",
+                  "and DRDT3 all have, the step from the rung above ± one standard error (from 3 seeds on; paired "
+                  "over seeds where both rungs are the same trained DRDT3 models, else from the two sets of seeds' "
+                  "spread; with 3 seeds a t-test at 5 % needs about 4.3 SE paired and 2.8 SE unpaired), and the "
+                  "action MSE on the fixed windows (coarse, or refined for the refiner's rung). The DT -> DT3 rung "
+                  "changes the block and the loss together; `dt3_l2` (DT3 with DT's loss) splits them where it ran.", "",
                   "| dataset | seeds | rung | score | step ± SE | action MSE |", "|---|---|---|---|---|---|"]
         for ds, (seeds, rows) in ladder.items():
             if not seeds:

@@ -149,6 +149,7 @@ class FastActor:
         assert isinstance(block, AttentionTTTBlock)
         ttt = block.ttt
         D, H, d = ttt.d_model, ttt.n_heads, ttt.head_dim
+        assert ttt.qkv_proj.bias is None  # (the folds below need theta_Q/K/V linear)
         # One matmul gives every per-token input of the inner loop: theta_Q/K/V are linear (no bias), so
         # k W0 + b0 = x (theta_K W0) + b0 (and the same for q), and the affine pieces of the loss's
         # gradient fold into the columns too (see _ttt).
@@ -328,9 +329,9 @@ class FastActor:
         H = c.shape[-1]
         c = th.addmm(self.cond2_b, c.view(N * B, H), self.cond2_w)
         mods = th.addmm(self.mod_b, F.silu(c), self.mod_w)  # (N*B, P*H): step-major, then row
-        P = self.mod_parts
+        P, one_row = self.mod_parts, B == 1
         # parts[idx * P + j]: modulation j of step idx, (H,) for one row (LayerNorm's own affine takes it), else (B, H)
-        parts = (mods.view(N * P, H) if B == 1 else mods.view(N, B, P, H).transpose(1, 2).reshape(N * P, B, H)).unbind(0)
+        parts = (mods.view(N * P, H) if one_row else mods.view(N, B, P, H).transpose(1, 2).reshape(N * P, B, H)).unbind(0)
         if deterministic:
             a = None
         else:
@@ -342,7 +343,7 @@ class FastActor:
             h = self.x_b.expand(B, H) if a is None else th.addmm(self.x_b, a, self.x_w)
             for j, (gated, w_in, b_in, w_out, b_out) in enumerate(self.ref_blocks):
                 shift, scale, gate = mod[3 * j : 3 * j + 3]
-                u = th.addmm(b_in, _modulated_norm(h, shift, scale), w_in)
+                u = th.addmm(b_in, _modulated_norm(h, shift, scale, one_row), w_in)
                 if gated:
                     left, right = u.chunk(2, dim=-1)
                     u = F.gelu(left).mul_(right)
@@ -351,7 +352,7 @@ class FastActor:
                 h = th.addcmul(h, gate, th.addmm(b_out, u, w_out))
             # a0 = sqrt(1/abar) a - sqrt(1/abar - 1) eps, eps = y W + b (the scaled final layer: _prepare_refiner)
             final_w, final_b = self.final_scaled[idx]
-            y = _modulated_norm(h, mod[-2], mod[-1])
+            y = _modulated_norm(h, mod[-2], mod[-1], one_row)
             a0 = th.addmm(final_b if a is None else th.add(final_b, a, alpha=recip), y, final_w)
             if self.clip_denoised:
                 a0 = a0.clamp_(-1.0, 1.0)
@@ -361,9 +362,9 @@ class FastActor:
         return a.clamp(-1.0, 1.0)
 
 
-def _modulated_norm(h: th.Tensor, shift: th.Tensor, scale: th.Tensor) -> th.Tensor:
-    """adaLN's ``LN(h) * (1 + scale) + shift`` of h ``(B, H)``; the modulations are ``(B, H)``, or ``(H,)`` for one
-    row (then LayerNorm's own affine applies them: one op). ``scale`` holds ``1 + scale`` already."""
-    if shift.dim() == 1:
+def _modulated_norm(h: th.Tensor, shift: th.Tensor, scale: th.Tensor, one_row: bool) -> th.Tensor:
+    """adaLN's ``LN(h) * (1 + scale) + shift`` of h ``(B, H)``; the modulations are ``(B, H)``, or ``(H,)`` for
+    ``one_row`` (B = 1: LayerNorm's own affine applies them, one op). ``scale`` holds ``1 + scale`` already."""
+    if one_row:
         return F.layer_norm(h, h.shape[-1:], scale, shift, eps=1e-6)
     return th.addcmul(shift, F.layer_norm(h, h.shape[-1:], eps=1e-6), scale)

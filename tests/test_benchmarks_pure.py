@@ -149,18 +149,18 @@ def test_second_half_trend_is_the_slope_of_the_later_evaluations(study):
 
 def test_ingredient_ladder_steps_from_dt_to_drdt3_over_shared_seeds(study):
     """Rungs DT -> DT3 -> DRDT3 coarse-only -> DRDT3 -> DRDT3 stochastic over the seeds all three have (DT's
-    seed 3 and a DRDT3 run without the coarse-only score are left out); steps and their SEs by hand: from
-    the two sets of seeds' spread across algorithms, paired over seeds between DRDT3's ways of acting."""
+    seed 4, and seed 3, where DRDT3 lacks the coarse-only score, are left out); steps and their SEs worked
+    out by hand: unpaired across algorithms, paired over seeds between DRDT3's ways of acting."""
     def run(algo, seed, last, mse, **extra):
         r = study_run(algo, seed, last, [0.0, last])
         r["curve"][-1]["coarse_mse"] = mse
         return {**r, **extra}
 
-    runs = [run("dt", s, v, 0.03) for s, v in enumerate((40, 50, 60, 99))]
-    runs += [run("dt3", s, v, 0.04) for s, v in enumerate((30, 36, 30))]
+    runs = [run("dt", s, v, 0.03) for s, v in enumerate((40, 50, 60, 99, 99))]
+    runs += [run("dt3", s, v, 0.04) for s, v in enumerate((30, 36, 30, 99))]
     runs += [run("drdt3", s, v, 0.05, coarse_only_normalized_mean=c, stochastic_normalized_mean=t)
              for s, (v, c, t) in enumerate(((20, 24, 30), (26, 27, 29), (23, 27, 40)))]
-    runs.append(run("drdt3", 4, 0, 0.05, stochastic_normalized_mean=0.0))  # no coarse-only score
+    runs.append(run("drdt3", 3, 0, 0.05, stochastic_normalized_mean=0.0))  # no coarse-only score
     for r in runs:
         if r["algo"] == "drdt3":
             r["curve"][-1]["refined_mse"] = 0.06
@@ -169,16 +169,14 @@ def test_ingredient_ladder_steps_from_dt_to_drdt3_over_shared_seeds(study):
     assert [row["mean"] for row in rows] == pytest.approx([50, 32, 26, 23, 33])
     assert rows[0]["step"] is None
     assert [row["step"] for row in rows[1:]] == pytest.approx([-18, -6, -3, 10])
-    welch = lambda a, b: np.sqrt((np.var(a, ddof=1) + np.var(b, ddof=1)) / 3)  # noqa: E731
-    paired = lambda a, b: np.std(np.subtract(a, b), ddof=1) / np.sqrt(3)  # noqa: E731
-    assert rows[1]["se"] == pytest.approx(welch([30, 36, 30], [40, 50, 60]))
-    assert rows[2]["se"] == pytest.approx(welch([24, 27, 27], [30, 36, 30]))
-    assert rows[3]["se"] == pytest.approx(paired([20, 26, 23], [24, 27, 27]))
-    assert rows[4]["se"] == pytest.approx(paired([30, 29, 40], [20, 26, 23]))
+    # sample variances: DT3 (30, 36, 30) 12, DT (40, 50, 60) 100, coarse-only (24, 27, 27) 3; paired differences
+    # refined - coarse-only (-4, -1, -4): std sqrt(3); stochastic - refined (10, 3, 17): std 7
+    assert [row["se"] for row in rows[1:]] == pytest.approx(
+        [np.sqrt(112 / 3), np.sqrt(15 / 3), np.sqrt(3) / np.sqrt(3), 7 / np.sqrt(3)])
     assert [row["mse"] for row in rows] == pytest.approx([0.03, 0.04, 0.05, 0.06, None])
-    # one shared seed: steps but no standard error; no DT3 at all: no seeds
-    seeds, rows = study.ingredient_ladder([r for r in runs if r["seed"] in (0, 3)], "hopper-medium")
-    assert seeds == [0] and np.isnan(rows[1]["se"]) and rows[1]["step"] == pytest.approx(-10)
+    # fewer than 3 shared seeds: steps but no standard error; no DT3 at all: no seeds
+    seeds, rows = study.ingredient_ladder([r for r in runs if r["seed"] in (0, 1)], "hopper-medium")
+    assert seeds == [0, 1] and np.isnan(rows[1]["se"]) and rows[1]["step"] == pytest.approx(-12)
     assert study.ingredient_ladder([r for r in runs if r["algo"] != "dt3"], "hopper-medium")[0] == []
 
 
