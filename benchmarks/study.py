@@ -347,11 +347,12 @@ def run_spread(runs: list[dict], value=last_score) -> float:
     return max(spread, float(np.std(lasts, ddof=1))) if len(runs) == 2 else spread
 
 
-def gap_noise(runs: list[dict], dataset: str, seeds: list[int], value=last_score) -> float:
-    """One standard error of mean(DRDT3 value) - mean(DT value) over ``seeds`` (see :func:`run_spread`)."""
+def gap_noise(runs: list[dict], dataset: str, seeds: list[int], value=last_score,
+              algos: tuple[str, str] = ("drdt3", "dt")) -> float:
+    """One standard error of mean(``algos[0]`` value) - mean(``algos[1]`` value) over ``seeds`` (DRDT3 minus DT
+    by default; see :func:`run_spread`)."""
     n = len(seeds)
-    spread = {a: run_spread([r for r in _per_seed(runs, a, dataset) if r["seed"] in seeds], value)
-              for a in ("drdt3", "dt")}
+    spread = {a: run_spread([r for r in _per_seed(runs, a, dataset) if r["seed"] in seeds], value) for a in algos}
     return float(np.sqrt(sum(s**2 / n for s in spread.values())))
 
 
@@ -463,24 +464,29 @@ def write_report(runs: list[dict], grid: str) -> None:
                        for r in _per_seed(sel, algo, ds)]) for ds in datasets]
         lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
     lines.append("")
-    if "dt" in algos and "drdt3" in algos:
-        lines += ["## The goal: DRDT3 (paper recipe) minus DT, per dataset (issue 11: >= +10 on medium and "
-                  "medium-replay, mean of 3 seeds, last checkpoint; >= 0 on medium-expert)", "",
+    pairs = [(pair, title) for pair, title in (
+        (("drdt3", "dt"), "DRDT3 (paper recipe) minus DT, per dataset (issue 11: >= +10 on medium and medium-replay, "
+                          "mean of 3 seeds, last checkpoint; >= 0 on medium-expert)"),
+        (("dt3", "dt"), "DT3 minus DT (issue 11: DT3 >= DT)")) if set(pair) <= set(algos)]
+    for (first, second), title in pairs:
+        lines += [f"## The goal: {title}", "",
                   f"| dataset | seeds (both) | last ± SE | best ± SE | mean of last {tail} ± SE |",
                   "|---|---|---|---|---|"]
         for ds in datasets:
-            seeds = sorted({r["seed"] for r in _per_seed(sel, "dt", ds)} & {r["seed"] for r in _per_seed(sel, "drdt3", ds)})
+            seeds = sorted({r["seed"] for r in _per_seed(sel, first, ds)} & {r["seed"] for r in _per_seed(sel, second, ds)})
             if not seeds:
                 continue
 
-            def gap(value, ds: str = ds, seeds: list = seeds) -> str:
-                per = {a: [value(r) for r in _per_seed(sel, a, ds) if r["seed"] in seeds] for a in ("drdt3", "dt")}
-                noise = gap_noise(sel, ds, seeds, value)
-                return f"{np.mean(per['drdt3']) - np.mean(per['dt']):+.1f}" + (f" ± {noise:.1f}" if np.isfinite(noise) else "")
+            def gap(value, ds: str = ds, seeds: list = seeds, pair: tuple = (first, second)) -> str:
+                per = {a: [value(r) for r in _per_seed(sel, a, ds) if r["seed"] in seeds] for a in pair}
+                noise = gap_noise(sel, ds, seeds, value, pair)
+                return f"{np.mean(per[pair[0]]) - np.mean(per[pair[1]]):+.1f}" + (f" ± {noise:.1f}" if np.isfinite(noise) else "")
 
             lines.append(f"| {ds} | {len(seeds)} | {gap(last_score)} | {gap(lambda r: r['best_normalized_mean'])} | "
                          f"{gap(lambda r: float(np.mean([p['normalized_mean'] for p in r['curve'][-tail:]])))} |")
-        lines += ["", "SE: one standard error of the gap at this many seeds, sqrt(s_DRDT3^2 / n + s_DT^2 / n), "
+        lines.append("")
+    if pairs:
+        lines += ["SE: one standard error of the gap at this many seeds, sqrt(s_1^2 / n + s_2^2 / n), "
                   "where s is the spread of one run's score. With 3+ seeds s is the seeds' sample std (for each "
                   "column); with fewer, for the last checkpoint only, it is the larger of the seeds' std (2 "
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "

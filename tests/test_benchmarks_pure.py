@@ -118,6 +118,10 @@ def test_gap_noise_from_seeds_or_from_the_curves(study):
              for s, last in enumerate(lasts)]
     expected = np.sqrt(10.0**2 / 3 + np.std([30, 30, 36], ddof=1) ** 2 / 3)
     assert study.gap_noise(three, "hopper-medium", [0, 1, 2]) == pytest.approx(expected)
+    # another pair (DT3 minus DT): the same runs under DT3's name give the same SE; DRDT3's are not read
+    as_dt3 = [{**r, "algo": "dt3"} if r["algo"] == "drdt3" else r for r in three]
+    assert study.gap_noise(as_dt3 + [study_run("drdt3", 0, 0, [0, 1000])], "hopper-medium", [0, 1, 2],
+                           algos=("dt3", "dt")) == pytest.approx(expected)
     # one seed each: curves of 6 evaluations, second half = the last 3
     one = [study_run("drdt3", 0, 50, [0, 0, 0, 40, 50, 60]), study_run("dt", 0, 30, [99, 99, 99, 30, 32, 34])]
     expected = np.sqrt(np.var([40, 50, 60], ddof=1) + np.var([30, 32, 34], ddof=1))
