@@ -515,7 +515,7 @@ def write_report(runs: list[dict], grid: str) -> None:
     lines += [f"## Are the curves still rising? (the second half of the evaluations, steps {half}-{cfg['steps']})", "",
               "Slope: the least-squares slope of the normalised score over that half's evaluations, in points per "
               "10,000 steps, mean ± standard error over seeds (one seed: its own slope); a slope inside ±2 SE is "
-              "flat. Fit: the coarse action MSE on the fixed windows at the end over the one at the half "
+              "flat, and with 3 seeds a t-test at 5 % needs about ±4.3 SE (2 degrees of freedom). Fit: the coarse action MSE on the fixed windows at the end over the one at the half "
               "(below 1: the model still fits the data better).", "",
               "| algorithm | dataset | seeds | score slope (points / 10k steps) | fit: MSE end / MSE half |",
               "|---|---|---|---|---|"]
