@@ -75,6 +75,9 @@ from d3rlpy_peer import run_d3rlpy  # noqa: E402
 RUNS = Path(os.environ.get("SB3_DRDT3_STUDY_RUNS", ROOT / "runs" / "study"))
 ETA_GRID = (0.5, 0.75, 1.0, 1.25, 1.5)
 ETA = 1.0  # the target-return rule of every curve: ETA x the best dataset return
+# The final model's own evaluation: 10x the curve's episodes on fresh reset seeds (none of the curve's), so the
+# last checkpoint's score carries about a third (1 / sqrt(10)) of the 10-episode evaluation's error.
+FINAL_EPISODES, FINAL_SEED = 100, 20_000
 
 # name -> (class, algorithm kwargs, policy kwargs). Library defaults unless a variant says otherwise.
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
@@ -244,12 +247,34 @@ def run_ours(spec: dict) -> dict:
             record["coarse_only_returns"] = _evaluate(model, spec, spec["target_return"])
         finally:
             model.policy.refiner = refiner
+    record["final_eval"] = final_evaluation(model, spec)
     best = spec["target_return"] / spec["eta"]  # the dataset's best episode return
     record["conditioning"] = conditioning_diagnostics(model, shift=0.5 * best)  # does it use the asked return?
     if spec["seed"] == 0:
         record["target_sweep"] = [{"eta": eta, "target": eta * best, "returns": _evaluate(model, spec, eta * best)}
                                   for eta in ETA_GRID]
     return record
+
+
+def final_evaluation(model, spec: dict) -> dict:
+    """The final model on :data:`FINAL_EPISODES` fresh episodes (10 envs, reset seeds from :data:`FINAL_SEED`) at
+    the run's target: ``returns``, and with a refiner ``stochastic_returns`` (the paper's sampler) too; the
+    normalised means are added by :func:`normalise_final_eval`."""
+    fresh = {**spec, "eval_episodes": FINAL_EPISODES, "eval_seed": FINAL_SEED}
+    out = {"episodes": FINAL_EPISODES, "eval_seed": FINAL_SEED, "returns": _evaluate(model, fresh, spec["target_return"])}
+    if model.policy.refiner is not None:
+        out["stochastic_returns"] = _evaluate(model, fresh, spec["target_return"], deterministic=False)
+    return out
+
+
+def normalise_final_eval(final: dict) -> dict:
+    """``final`` (from :func:`final_evaluation`) with ``normalized_mean`` (and ``stochastic_normalized_mean``)
+    and ``normalized_se``: the standard error of that mean from its episodes' spread (the evaluation's own error)."""
+    scores = normalise(final["returns"])
+    final.update(normalized_mean=float(scores.mean()), normalized_se=float(scores.std(ddof=1) / np.sqrt(len(scores))))
+    if "stochastic_returns" in final:
+        final["stochastic_normalized_mean"] = float(normalise(final["stochastic_returns"]).mean())
+    return final
 
 
 # ---------------------------------------------------------------------------------------- BC, peers
@@ -263,21 +288,42 @@ def run_peer(spec: dict) -> dict:
     return run_d3rlpy(spec, eval_every=spec["eval_every"])
 
 
+def _final_model(rec: dict, grid: str):
+    """The final model of ``rec`` (a finished sb3_drdt3 run of ``grid``) from its run folder, or None where the
+    folder no longer holds it."""
+    import sb3_drdt3
+
+    if rec.get("study") != grid or rec["algo"] not in VARIANTS or "error" in rec:
+        return None
+    ckpt = run_dir(rec) / "model.zip"
+    if not ckpt.exists() or json.loads((ckpt.parent / "progress.json").read_text())["curve"][-1]["step"] != rec["steps"]:
+        return None  # (gone, or not the final model)
+    # (acting uncompiled: the same fp32 function as the compiled acting of the curve, without a compile per model)
+    return getattr(sb3_drdt3, VARIANTS[rec["algo"]][0]).load(ckpt, dataset=DATASETS[rec["dataset"]], device="cpu",
+                                                              compile=False)
+
+
+def backfill_final_eval(path: Path, grid: str) -> None:
+    """Add ``final_eval`` (:func:`final_evaluation`) to the grid's finished sb3_drdt3 runs that lack it, from the
+    final model their run folder still holds (runs that finished before the final evaluation existed)."""
+    import torch as th
+
+    th.set_num_threads(1)
+    for rec in load_runs(path):
+        if "final_eval" in rec or (model := _final_model(rec, grid)) is None:
+            continue
+        rec["final_eval"] = normalise_final_eval(final_evaluation(model, rec))
+        append_run(path, rec)
+        print(f"{rec['algo']} {rec['dataset']} seed {rec['seed']}: last {rec['normalized_mean']:.1f} on "
+              f"{rec['eval_episodes']} episodes, {rec['final_eval']['normalized_mean']:.1f} on {FINAL_EPISODES}", flush=True)
+
+
 def backfill_conditioning(path: Path, grid: str) -> None:
     """Add ``conditioning`` to the grid's finished sb3_drdt3 runs that lack it, from the final model their run
     folder still holds (a run that finished before the diagnostic existed)."""
-    import sb3_drdt3
-
     for rec in load_runs(path):
-        if rec.get("study") != grid or rec["algo"] not in VARIANTS or "conditioning" in rec or "error" in rec:
+        if "conditioning" in rec or (model := _final_model(rec, grid)) is None:
             continue
-        ckpt = run_dir(rec) / "model.zip"
-        if not ckpt.exists():
-            continue
-        progress = json.loads((ckpt.parent / "progress.json").read_text())
-        if progress["curve"][-1]["step"] != rec["steps"]:
-            continue  # (not the final model)
-        model = getattr(sb3_drdt3, VARIANTS[rec["algo"]][0]).load(ckpt, dataset=DATASETS[rec["dataset"]], device="cpu")
         rec["conditioning"] = conditioning_diagnostics(model, shift=0.5 * rec["target_return"] / rec["eta"])
         append_run(path, rec)
         print(f"{rec['algo']} {rec['dataset']} seed {rec['seed']}: {rec['conditioning']}", flush=True)
@@ -292,6 +338,8 @@ def run_one(spec: dict) -> dict:
         point.setdefault("normalized_mean", float(normalise(point["returns"]).mean()))
     for point in body.get("target_sweep", []):
         point["normalized_mean"] = float(normalise(point["returns"]).mean())
+    if "final_eval" in body:
+        normalise_final_eval(body["final_eval"])
     for name in ("stochastic", "coarse_only"):
         if f"{name}_returns" in body:
             body[f"{name}_normalized_mean"] = float(normalise(body[f"{name}_returns"]).mean())
@@ -354,6 +402,26 @@ def gap_noise(runs: list[dict], dataset: str, seeds: list[int], value=last_score
     n = len(seeds)
     spread = {a: run_spread([r for r in _per_seed(runs, a, dataset) if r["seed"] in seeds], value) for a in algos}
     return float(np.sqrt(sum(s**2 / n for s in spread.values())))
+
+
+def final_score(run: dict) -> float:
+    """The final model's score on the :data:`FINAL_EPISODES` fresh episodes."""
+    return run["final_eval"]["normalized_mean"]
+
+
+def final_eval_gap(runs: list[dict], dataset: str, algos: tuple[str, str]) -> dict:
+    """mean(``algos[0]``) - mean(``algos[1]``) of :func:`final_score` over the seeds where both have a final
+    evaluation: ``seeds``, ``gap``, ``se`` (one standard error from the seeds' spread, as :func:`gap_noise`; NaN
+    below 3 seeds) and ``eval_se``, the part of it the evaluation alone contributes, from the episodes' spread:
+    sqrt(sum over algorithms and seeds of the runs' ``normalized_se``^2) / n."""
+    have = [r for r in runs if "final_eval" in r]
+    seeds = sorted(set.intersection(*({r["seed"] for r in _per_seed(have, a, dataset)} for a in algos)))
+    if not seeds:
+        return {"seeds": [], "gap": float("nan"), "se": float("nan"), "eval_se": float("nan")}
+    per = {a: [r for r in _per_seed(have, a, dataset) if r["seed"] in seeds] for a in algos}
+    gap = float(np.mean([final_score(r) for r in per[algos[0]]]) - np.mean([final_score(r) for r in per[algos[1]]]))
+    eval_se = float(np.sqrt(sum(r["final_eval"]["normalized_se"] ** 2 for a in algos for r in per[a])) / len(seeds))
+    return {"seeds": seeds, "gap": gap, "se": gap_noise(have, dataset, seeds, final_score, algos), "eval_se": eval_se}
 
 
 def second_half_trend(run: dict) -> tuple[float, float | None]:
@@ -492,6 +560,9 @@ def write_report(runs: list[dict], grid: str) -> None:
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
                   "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
                   "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]
+    final = [r for r in sel if "final_eval" in r]
+    if final:
+        lines += _final_eval_section(final, datasets, algos)
     ladder = {ds: ingredient_ladder(sel, ds) for ds in datasets}
     if any(seeds for seeds, _ in ladder.values()):
         lines += ["## Which ingredient? From DT to DRDT3 one at a time (last checkpoint)", "",
@@ -590,6 +661,42 @@ def write_report(runs: list[dict], grid: str) -> None:
     _plots(sel, grid, datasets, algos)
 
 
+def _final_eval_section(final: list[dict], datasets: list[str], algos: list[str]) -> list[str]:
+    """The report's tables of the final models' :data:`FINAL_EPISODES`-episode evaluation."""
+    err10 = [float(np.std(normalise(r["curve"][-1]["returns"]), ddof=1) / np.sqrt(len(r["curve"][-1]["returns"])))
+             for r in final]
+    err100 = [r["final_eval"]["normalized_se"] for r in final]
+    lines = [f"## Last checkpoint on {FINAL_EPISODES} fresh episodes (the final model; sb3_drdt3 runs whose final "
+             "model was kept)", "",
+             f"The final model evaluated again on {FINAL_EPISODES} episodes (10 envs, reset seeds {FINAL_SEED}+i: none "
+             "of the curve's), at the same target: the same quantity as the last checkpoint's score above, measured "
+             f"more precisely. One run's evaluation error (the standard error of its mean score from its episodes' "
+             f"spread, median over these {len(final)} runs): {np.median(err10):.1f} points on the curve's last "
+             f"{len(final[0]['curve'][-1]['returns'])} episodes, {np.median(err100):.1f} on these {FINAL_EPISODES}. "
+             "Runs whose final model was no longer kept (seed 0 on hopper-medium of the first runs) are missing "
+             "here, so the seeds can differ from the tables above.", "",
+             "| algorithm | " + " | ".join(datasets) + " |", "|---|" + "---|" * len(datasets)]
+    for algo in [a for a in algos if any(r["algo"] == a for r in final)]:
+        rows = [("", final_score)]
+        if any("stochastic_normalized_mean" in r["final_eval"] for r in final if r["algo"] == algo):
+            rows.append((", stochastic sampler", lambda r: r["final_eval"]["stochastic_normalized_mean"]))
+        for suffix, value in rows:
+            cells = [_fmt([value(r) for r in _per_seed(final, algo, ds)]) for ds in datasets]
+            lines.append(f"| {LABELS.get(algo, algo)}{suffix} | " + " | ".join(cells) + " |")
+    lines += ["", f"| gap ({FINAL_EPISODES} episodes) | dataset | seeds (both) | gap ± SE | of which evaluation error |",
+              "|---|---|---|---|---|"]
+    for pair, label in ((("drdt3", "dt"), "DRDT3 (paper recipe) minus DT"), (("dt3", "dt"), "DT3 minus DT")):
+        for ds in datasets:
+            g = final_eval_gap(final, ds, pair)
+            if g["seeds"]:
+                se = f" ± {g['se']:.1f}" if np.isfinite(g["se"]) else " (SE needs 3 seeds)"
+                lines.append(f"| {label} | {ds} | {','.join(map(str, g['seeds']))} | {g['gap']:+.1f}{se} | "
+                             f"± {g['eval_se']:.1f} |")
+    return lines + ["", "SE as in the goal tables (from the seeds' spread, 3+ seeds); \"of which evaluation "
+                    "error\": the part of it that the evaluation's own error alone would give, from the episodes' "
+                    "spread (the rest is how much the seeds' trained policies differ).", ""]
+
+
 def _plots(sel: list[dict], grid: str, datasets: list[str], algos: list[str]) -> None:
     import matplotlib
 
@@ -664,6 +771,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "scores.json")
     parser.add_argument("--commit", action="store_true", help="git-commit the results after every finished run")
     parser.add_argument("--table-only", action="store_true")
+    parser.add_argument("--backfill-final-eval", action="store_true",
+                        help=f"evaluate the final models of finished runs that lack it on {FINAL_EPISODES} fresh episodes")
     parser.add_argument("--backfill-conditioning", action="store_true",
                         help="add the return-conditioning diagnostic to finished runs whose final model is in --runs-dir")
     parser.add_argument("--runs-dir", type=Path, default=RUNS,
@@ -676,7 +785,9 @@ def main() -> None:
     cfg = GRIDS[args.grid]
     if args.backfill_conditioning:
         backfill_conditioning(args.out, args.grid)
-    if args.table_only or args.backfill_conditioning:
+    if args.backfill_final_eval:
+        backfill_final_eval(args.out, args.grid)
+    if args.table_only or args.backfill_conditioning or args.backfill_final_eval:
         write_report(load_runs(args.out), args.grid)
         return
     best = {ds: best_return(ds) for ds in {ds for _, ds, _ in cfg["runs"]}}

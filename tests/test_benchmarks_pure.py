@@ -252,3 +252,38 @@ def test_gpu_speed_table_gives_the_speed_up_over_fp32_eager_of_the_same_model_an
     assert compiled[4] == "4.00" and compiled[5] == "2.00"  # best round's ms, and that round's host CPU ms
     assert compiled[6] == f"{0.020 / 0.004:.2f}x"  # DT's fp32 eager best over this best, not DRDT3's
     assert by_key[("DRDT3", "fp32 (fp32)", "False")][6] == "1.00x"
+
+
+def test_final_eval_gap_over_the_seeds_both_have(study):
+    """The 100-episode gap: over the seeds where both algorithms have a final evaluation (DT's seed 3 and
+    DRDT3's seed 0 without one, DRDT3's seed 4 without DT are left out); its SE from the seeds' spread, and the evaluation's share from
+    the runs' own standard errors, worked out by hand."""
+    def run(algo, seed, score, se):
+        r = study_run(algo, seed, 0.0, [0.0])
+        if score is not None:
+            r["final_eval"] = {"normalized_mean": score, "normalized_se": se}
+        return r
+
+    runs = [run("dt", s, v, 2.0) for s, v in enumerate((40, 50, 60, 99))]
+    runs += [run("drdt3", 0, None, None)] + [run("drdt3", s, v, 1.0) for s, v in ((1, 30), (2, 45))]
+    runs.append(run("drdt3", 4, 70, 1.0))
+    g = study.final_eval_gap(runs, "hopper-medium", ("drdt3", "dt"))
+    assert g["seeds"] == [1, 2] and g["gap"] == pytest.approx((30 + 45) / 2 - (50 + 60) / 2)
+    assert np.isnan(g["se"])  # 2 seeds: no SE from the seeds' spread
+    assert g["eval_se"] == pytest.approx(np.sqrt(2 * 1.0**2 + 2 * 2.0**2) / 2)
+    runs += [run("drdt3", 0, 35, 1.0)]
+    runs = [r for r in runs if not (r["algo"] == "drdt3" and r["seed"] == 0 and "final_eval" not in r)]
+    g = study.final_eval_gap(runs, "hopper-medium", ("drdt3", "dt"))
+    assert g["seeds"] == [0, 1, 2] and g["gap"] == pytest.approx(np.mean([35, 30, 45]) - 50)
+    assert g["se"] == pytest.approx(np.sqrt(np.var([35, 30, 45], ddof=1) / 3 + np.var([40, 50, 60], ddof=1) / 3))
+    assert study.final_eval_gap(runs, "hopper-medium-replay", ("drdt3", "dt"))["seeds"] == []
+
+
+def test_final_eval_normalised_mean_and_its_standard_error(study):
+    returns = [100.0, 1000.0, 2000.0, 3000.0]
+    final = study.normalise_final_eval({"returns": returns, "stochastic_returns": [3000.0, 3000.0]})
+    d4rl = lambda r: 100.0 * (r - HOPPER_RANDOM) / (HOPPER_EXPERT - HOPPER_RANDOM)  # noqa: E731
+    expected = [d4rl(r) for r in returns]
+    assert final["normalized_mean"] == pytest.approx(np.mean(expected))
+    assert final["normalized_se"] == pytest.approx(np.std(expected, ddof=1) / 2)
+    assert final["stochastic_normalized_mean"] == pytest.approx(d4rl(3000.0))
