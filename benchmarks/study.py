@@ -257,8 +257,8 @@ def run_ours(spec: dict) -> dict:
 
 
 def final_evaluation(model, spec: dict) -> dict:
-    """The final model on :data:`FINAL_EPISODES` fresh episodes (10 envs, reset seeds from :data:`FINAL_SEED`) at
-    the run's target: ``returns``, and with a refiner ``stochastic_returns`` (the paper's sampler) too; the
+    """The final model on :data:`FINAL_EPISODES` fresh episodes at the run's target (10 envs seeded
+    :data:`FINAL_SEED` + i at their first reset, then 10 consecutive episodes each): ``returns``, and with a refiner ``stochastic_returns`` (the paper's sampler) too; the
     normalised means are added by :func:`normalise_final_eval`."""
     fresh = {**spec, "eval_episodes": FINAL_EPISODES, "eval_seed": FINAL_SEED}
     out = {"episodes": FINAL_EPISODES, "eval_seed": FINAL_SEED, "returns": _evaluate(model, fresh, spec["target_return"])}
@@ -298,7 +298,8 @@ def _final_model(rec: dict, grid: str):
     ckpt = run_dir(rec) / "model.zip"
     if not ckpt.exists() or json.loads((ckpt.parent / "progress.json").read_text())["curve"][-1]["step"] != rec["steps"]:
         return None  # (gone, or not the final model)
-    # (acting uncompiled: the same fp32 function as the compiled acting of the curve, without a compile per model)
+    # (acting eager, through FastActor: the same fp32 function as the curve's compiled acting, without a compile
+    # per model)
     return getattr(sb3_drdt3, VARIANTS[rec["algo"]][0]).load(ckpt, dataset=DATASETS[rec["dataset"]], device="cpu",
                                                               compile=False)
 
@@ -411,17 +412,20 @@ def final_score(run: dict) -> float:
 
 def final_eval_gap(runs: list[dict], dataset: str, algos: tuple[str, str]) -> dict:
     """mean(``algos[0]``) - mean(``algos[1]``) of :func:`final_score` over the seeds where both have a final
-    evaluation: ``seeds``, ``gap``, ``se`` (one standard error from the seeds' spread, as :func:`gap_noise`; NaN
-    below 3 seeds) and ``eval_se``, the part of it the evaluation alone contributes, from the episodes' spread:
-    sqrt(sum over algorithms and seeds of the runs' ``normalized_se``^2) / n."""
+    evaluation: ``seeds``, ``gap``, ``se``, one standard error from the seeds' spread, sqrt(s_1^2 / n + s_2^2 / n)
+    with s the seeds' sample std (as :func:`gap_noise` from 3 seeds; from 2 seeds too here, where it is rough; NaN
+    for 1), and ``eval_se``, what the evaluation alone contributes to it, from the episodes' spread:
+    sqrt(sum over algorithms and seeds of the runs' ``normalized_se``^2) / n (the two combine in quadrature)."""
     have = [r for r in runs if "final_eval" in r]
     seeds = sorted(set.intersection(*({r["seed"] for r in _per_seed(have, a, dataset)} for a in algos)))
     if not seeds:
         return {"seeds": [], "gap": float("nan"), "se": float("nan"), "eval_se": float("nan")}
-    per = {a: [r for r in _per_seed(have, a, dataset) if r["seed"] in seeds] for a in algos}
-    gap = float(np.mean([final_score(r) for r in per[algos[0]]]) - np.mean([final_score(r) for r in per[algos[1]]]))
-    eval_se = float(np.sqrt(sum(r["final_eval"]["normalized_se"] ** 2 for a in algos for r in per[a])) / len(seeds))
-    return {"seeds": seeds, "gap": gap, "se": gap_noise(have, dataset, seeds, final_score, algos), "eval_se": eval_se}
+    per = {a: [final_score(r) for r in _per_seed(have, a, dataset) if r["seed"] in seeds] for a in algos}
+    n = len(seeds)
+    se = float(np.sqrt(sum(np.var(v, ddof=1) / n for v in per.values()))) if n >= 2 else float("nan")
+    eval_se = float(np.sqrt(sum(r["final_eval"]["normalized_se"] ** 2 for a in algos for r in _per_seed(have, a, dataset)
+                                if r["seed"] in seeds)) / n)
+    return {"seeds": seeds, "gap": float(np.mean(per[algos[0]]) - np.mean(per[algos[1]])), "se": se, "eval_se": eval_se}
 
 
 def second_half_trend(run: dict) -> tuple[float, float | None]:
@@ -560,9 +564,8 @@ def write_report(runs: list[dict], grid: str) -> None:
                   "seeds) and the runs' own wobble (the pooled sample std of their evaluations over the second "
                   "half of training), a lower bound. A gap inside ±2 SE is not distinguishable from zero; with "
                   "3 seeds per side a t-test at 5 % needs about ±2.8 SE.", ""]
-    final = [r for r in sel if "final_eval" in r]
-    if final:
-        lines += _final_eval_section(final, datasets, algos)
+    if any("final_eval" in r for r in sel):
+        lines += _final_eval_section(sel, datasets, algos)
     ladder = {ds: ingredient_ladder(sel, ds) for ds in datasets}
     if any(seeds for seeds, _ in ladder.values()):
         lines += ["## Which ingredient? From DT to DRDT3 one at a time (last checkpoint)", "",
@@ -661,20 +664,25 @@ def write_report(runs: list[dict], grid: str) -> None:
     _plots(sel, grid, datasets, algos)
 
 
-def _final_eval_section(final: list[dict], datasets: list[str], algos: list[str]) -> list[str]:
-    """The report's tables of the final models' :data:`FINAL_EPISODES`-episode evaluation."""
+def _final_eval_section(sel: list[dict], datasets: list[str], algos: list[str]) -> list[str]:
+    """The report's tables of the final models' :data:`FINAL_EPISODES`-episode evaluation (``sel``: the grid's runs)."""
+    final = [r for r in sel if "final_eval" in r]
+    missing = [f"{r['algo']}/{r['dataset']}/s{r['seed']}" for r in sel if r["algo"] in VARIANTS and "final_eval" not in r]
     err10 = [float(np.std(normalise(r["curve"][-1]["returns"]), ddof=1) / np.sqrt(len(r["curve"][-1]["returns"])))
              for r in final]
     err100 = [r["final_eval"]["normalized_se"] for r in final]
+    n_envs = min(FINAL_EPISODES, 10)
     lines = [f"## Last checkpoint on {FINAL_EPISODES} fresh episodes (the final model; sb3_drdt3 runs whose final "
              "model was kept)", "",
-             f"The final model evaluated again on {FINAL_EPISODES} episodes (10 envs, reset seeds {FINAL_SEED}+i: none "
-             "of the curve's), at the same target: the same quantity as the last checkpoint's score above, measured "
-             f"more precisely. One run's evaluation error (the standard error of its mean score from its episodes' "
-             f"spread, median over these {len(final)} runs): {np.median(err10):.1f} points on the curve's last "
+             f"The final model evaluated again on {FINAL_EPISODES} episodes at the same target ({n_envs} envs seeded "
+             f"{FINAL_SEED}+i, i = 0-{n_envs - 1}, at their first reset, {FINAL_EPISODES // n_envs} consecutive episodes "
+             f"each; the curve's envs start from seeds {sel[0]['eval_seed']}+i): the same quantity as the last "
+             "checkpoint's score above, measured more precisely. One run's evaluation error (the standard error of "
+             "its mean score from its episodes' spread, median over these "
+             f"{len(final)} runs): {np.median(err10):.1f} points on the curve's last "
              f"{len(final[0]['curve'][-1]['returns'])} episodes, {np.median(err100):.1f} on these {FINAL_EPISODES}. "
-             "Runs whose final model was no longer kept (seed 0 on hopper-medium of the first runs) are missing "
-             "here, so the seeds can differ from the tables above.", "",
+             "Runs without a final evaluation (their final model was not kept, or it is not yet backfilled): "
+             + (", ".join(missing) if missing else "none") + "; so the seeds can differ from the tables above.", "",
              "| algorithm | " + " | ".join(datasets) + " |", "|---|" + "---|" * len(datasets)]
     for algo in [a for a in algos if any(r["algo"] == a for r in final)]:
         rows = [("", final_score)]
@@ -683,18 +691,20 @@ def _final_eval_section(final: list[dict], datasets: list[str], algos: list[str]
         for suffix, value in rows:
             cells = [_fmt([value(r) for r in _per_seed(final, algo, ds)]) for ds in datasets]
             lines.append(f"| {LABELS.get(algo, algo)}{suffix} | " + " | ".join(cells) + " |")
-    lines += ["", f"| gap ({FINAL_EPISODES} episodes) | dataset | seeds (both) | gap ± SE | of which evaluation error |",
+    lines += ["", f"| gap ({FINAL_EPISODES} episodes) | dataset | seeds (both) | gap ± SE | evaluation's part of the SE |",
               "|---|---|---|---|---|"]
     for pair, label in ((("drdt3", "dt"), "DRDT3 (paper recipe) minus DT"), (("dt3", "dt"), "DT3 minus DT")):
         for ds in datasets:
-            g = final_eval_gap(final, ds, pair)
+            g = final_eval_gap(final, ds, pair) if set(pair) <= set(algos) else {"seeds": []}
             if g["seeds"]:
-                se = f" ± {g['se']:.1f}" if np.isfinite(g["se"]) else " (SE needs 3 seeds)"
+                se = (f" ± {g['se']:.1f}" + (" (2 seeds: rough)" if len(g["seeds"]) == 2 else "")
+                      if np.isfinite(g["se"]) else "")
                 lines.append(f"| {label} | {ds} | {','.join(map(str, g['seeds']))} | {g['gap']:+.1f}{se} | "
                              f"± {g['eval_se']:.1f} |")
-    return lines + ["", "SE as in the goal tables (from the seeds' spread, 3+ seeds); \"of which evaluation "
-                    "error\": the part of it that the evaluation's own error alone would give, from the episodes' "
-                    "spread (the rest is how much the seeds' trained policies differ).", ""]
+    return lines + ["", "SE from the seeds' spread, sqrt(s_1^2 / n + s_2^2 / n) (s: the seeds' sample std; from 2 "
+                    "seeds a rough estimate); the evaluation's part: the SE the evaluation's own error alone would "
+                    "give, from the episodes' spread. The two combine in quadrature: the rest, sqrt(SE^2 - "
+                    "evaluation^2), is how much the seeds' trained policies differ.", ""]
 
 
 def _plots(sel: list[dict], grid: str, datasets: list[str], algos: list[str]) -> None:

@@ -255,9 +255,9 @@ def test_gpu_speed_table_gives_the_speed_up_over_fp32_eager_of_the_same_model_an
 
 
 def test_final_eval_gap_over_the_seeds_both_have(study):
-    """The 100-episode gap: over the seeds where both algorithms have a final evaluation (DT's seed 3 and
-    DRDT3's seed 0 without one, DRDT3's seed 4 without DT are left out); its SE from the seeds' spread, and the evaluation's share from
-    the runs' own standard errors, worked out by hand."""
+    """The 100-episode gap: over the seeds where both algorithms have a final evaluation (DRDT3's seed 0
+    without one, DT's seed 3 and DRDT3's seed 4 without a partner are left out); its SE from the seeds'
+    spread, and the evaluation's part from the runs' own standard errors, worked out by hand."""
     def run(algo, seed, score, se):
         r = study_run(algo, seed, 0.0, [0.0])
         if score is not None:
@@ -269,13 +269,14 @@ def test_final_eval_gap_over_the_seeds_both_have(study):
     runs.append(run("drdt3", 4, 70, 1.0))
     g = study.final_eval_gap(runs, "hopper-medium", ("drdt3", "dt"))
     assert g["seeds"] == [1, 2] and g["gap"] == pytest.approx((30 + 45) / 2 - (50 + 60) / 2)
-    assert np.isnan(g["se"])  # 2 seeds: no SE from the seeds' spread
+    assert g["se"] == pytest.approx(np.sqrt(np.var([30, 45], ddof=1) / 2 + np.var([50, 60], ddof=1) / 2))
     assert g["eval_se"] == pytest.approx(np.sqrt(2 * 1.0**2 + 2 * 2.0**2) / 2)
-    runs += [run("drdt3", 0, 35, 1.0)]
-    runs = [r for r in runs if not (r["algo"] == "drdt3" and r["seed"] == 0 and "final_eval" not in r)]
+    runs += [run("drdt3", 0, 35, 3.0)]
     g = study.final_eval_gap(runs, "hopper-medium", ("drdt3", "dt"))
     assert g["seeds"] == [0, 1, 2] and g["gap"] == pytest.approx(np.mean([35, 30, 45]) - 50)
     assert g["se"] == pytest.approx(np.sqrt(np.var([35, 30, 45], ddof=1) / 3 + np.var([40, 50, 60], ddof=1) / 3))
+    assert g["eval_se"] == pytest.approx(np.sqrt(3.0**2 + 2 * 1.0**2 + 3 * 2.0**2) / 3)
+    assert np.isnan(study.final_eval_gap([r for r in runs if r["seed"] == 0], "hopper-medium", ("drdt3", "dt"))["se"])
     assert study.final_eval_gap(runs, "hopper-medium-replay", ("drdt3", "dt"))["seeds"] == []
 
 
@@ -287,3 +288,24 @@ def test_final_eval_normalised_mean_and_its_standard_error(study):
     assert final["normalized_mean"] == pytest.approx(np.mean(expected))
     assert final["normalized_se"] == pytest.approx(np.std(expected, ddof=1) / 2)
     assert final["stochastic_normalized_mean"] == pytest.approx(d4rl(3000.0))
+
+
+def test_final_evaluation_asks_for_100_fresh_episodes_at_the_runs_target(study):
+    """100 episodes on reset seeds from 20000 (not the curve's 10000) at the run's own target; the stochastic
+    sampler too, only where the model has a refiner."""
+    calls = []
+
+    def fake_evaluate(model, spec, target, deterministic=True):
+        calls.append((spec["eval_episodes"], spec["eval_seed"], target, deterministic))
+        return [1.0] * spec["eval_episodes"]
+
+    spec = {"eval_episodes": 10, "eval_seed": 10_000, "target_return": 3611.0}
+    with mock.patch.object(study, "_evaluate", fake_evaluate):
+        for refiner in (None, object()):
+            model = mock.Mock()
+            model.policy.refiner = refiner
+            out = study.final_evaluation(model, spec)
+            assert out["episodes"] == 100 and len(out["returns"]) == 100
+            assert ("stochastic_returns" in out) is (refiner is not None)
+    assert calls == [(100, 20_000, 3611.0, True), (100, 20_000, 3611.0, True), (100, 20_000, 3611.0, False)]
+    assert spec["eval_episodes"] == 10  # the run's own spec is left as it was
