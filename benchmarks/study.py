@@ -132,6 +132,9 @@ GRIDS: dict[str, dict] = {
         *[("drdt3_state", _HM, s) for s in (1, 2)],
         *[("drdt3_state", _HMR, s) for s in (0, 1, 2)],
         ("dt3_l2", _HM, 0),
+        # a 4th seed of the three models on medium and medium-replay: more power for the goal's gaps, and 3 seeds
+        # with a kept final model (for the 100-episode evaluation) where seed 0's early models were not kept
+        *[(a, ds, 3) for ds in (_HM, _HMR) for a in ("dt", "drdt3", "dt3")],
         *[("drdt3_stopgrad", _HM, s) for s in (1, 2)],
         *[(a, _HM, 0) for a in ("drdt3_hidden", "drdt3_fp32")],
     ]),
