@@ -681,9 +681,10 @@ def _final_eval_section(sel: list[dict], datasets: list[str], algos: list[str]) 
              f"{FINAL_SEED}+i, i = 0-{n_envs - 1}, at their first reset, {FINAL_EPISODES // n_envs} consecutive episodes "
              f"each; the curve's envs start from seeds {sel[0]['eval_seed']}+i): the same quantity as the last "
              "checkpoint's score above, measured more precisely. One run's evaluation error (the standard error of "
-             "its mean score from its episodes' spread, median over these "
-             f"{len(final)} runs): {np.median(err10):.1f} points on the curve's last "
-             f"{len(final[0]['curve'][-1]['returns'])} episodes, {np.median(err100):.1f} on these {FINAL_EPISODES}. "
+             "its mean score from its episodes' spread; root mean square over these "
+             f"{len(final)} runs, the size that enters a mean of runs): {np.sqrt(np.mean(np.square(err10))):.1f} "
+             f"points on the curve's last {len(final[0]['curve'][-1]['returns'])} episodes, "
+             f"{np.sqrt(np.mean(np.square(err100))):.1f} on these {FINAL_EPISODES}. "
              "Runs without a final evaluation (their final model was not kept, or it is not yet backfilled): "
              + (", ".join(missing) if missing else "none") + "; so the seeds can differ from the tables above.", "",
              "| algorithm | " + " | ".join(datasets) + " |", "|---|" + "---|" * len(datasets)]
