@@ -78,6 +78,7 @@ ETA = 1.0  # the target-return rule of every curve: ETA x the best dataset retur
 # The final model's own evaluation: 10x the curve's episodes on fresh reset seeds (none of the curve's), so the
 # last checkpoint's score carries about a third (1 / sqrt(10)) of the 10-episode evaluation's error.
 FINAL_EPISODES, FINAL_SEED = 100, 20_000
+EVAL_ENVS = 10  # the most envs one evaluation steps at once (episodes are spread over them)
 
 # name -> (class, algorithm kwargs, policy kwargs). Library defaults unless a variant says otherwise.
 VARIANTS: dict[str, tuple[str, dict, dict]] = {
@@ -171,7 +172,7 @@ def _write_json(path: Path, obj) -> None:
 def _evaluate(model, spec: dict, target: float, deterministic: bool = True) -> list[float]:
     from sb3_drdt3.evaluation import evaluate
 
-    env = make_eval_env(min(spec["eval_episodes"], 10), spec["eval_seed"])
+    env = make_eval_env(min(spec["eval_episodes"], EVAL_ENVS), spec["eval_seed"])
     results = evaluate(model, env, spec["eval_episodes"], target_returns=[target], deterministic=deterministic)
     return results[0].returns.tolist()
 
@@ -423,12 +424,13 @@ def final_eval_gap(runs: list[dict], dataset: str, algos: tuple[str, str]) -> di
     seeds = sorted(set.intersection(*({r["seed"] for r in _per_seed(have, a, dataset)} for a in algos)))
     if not seeds:
         return {"seeds": [], "gap": float("nan"), "se": float("nan"), "eval_se": float("nan")}
-    per = {a: [final_score(r) for r in _per_seed(have, a, dataset) if r["seed"] in seeds] for a in algos}
+    paired = {a: [r for r in _per_seed(have, a, dataset) if r["seed"] in seeds] for a in algos}
+    scores = {a: [final_score(r) for r in rs] for a, rs in paired.items()}
     n = len(seeds)
-    se = float(np.sqrt(sum(np.var(v, ddof=1) / n for v in per.values()))) if n >= 2 else float("nan")
-    eval_se = float(np.sqrt(sum(r["final_eval"]["normalized_se"] ** 2 for a in algos for r in _per_seed(have, a, dataset)
-                                if r["seed"] in seeds)) / n)
-    return {"seeds": seeds, "gap": float(np.mean(per[algos[0]]) - np.mean(per[algos[1]])), "se": se, "eval_se": eval_se}
+    se = float(np.sqrt(sum(np.var(v, ddof=1) / n for v in scores.values()))) if n >= 2 else float("nan")
+    eval_se = float(np.sqrt(sum(r["final_eval"]["normalized_se"] ** 2 for rs in paired.values() for r in rs)) / n)
+    return {"seeds": seeds, "gap": float(np.mean(scores[algos[0]]) - np.mean(scores[algos[1]])), "se": se,
+            "eval_se": eval_se}
 
 
 def second_half_trend(run: dict) -> tuple[float, float | None]:
@@ -674,7 +676,7 @@ def _final_eval_section(sel: list[dict], datasets: list[str], algos: list[str]) 
     err10 = [float(np.std(normalise(r["curve"][-1]["returns"]), ddof=1) / np.sqrt(len(r["curve"][-1]["returns"])))
              for r in final]
     err100 = [r["final_eval"]["normalized_se"] for r in final]
-    n_envs = min(FINAL_EPISODES, 10)
+    n_envs = min(FINAL_EPISODES, EVAL_ENVS)
     lines = [f"## Last checkpoint on {FINAL_EPISODES} fresh episodes (the final model; sb3_drdt3 runs whose final "
              "model was kept)", "",
              f"The final model evaluated again on {FINAL_EPISODES} episodes at the same target ({n_envs} envs seeded "
