@@ -141,11 +141,15 @@ class FastActor:
         return {"qkv_w": _t(attn.c_attn), "qkv_b": attn.c_attn.bias.detach(), "proj_w": _t(attn.c_proj),
                 "proj_b": attn.c_proj.bias.detach(), "heads": attn.n_heads}
 
+    @staticmethod
+    def _prepare_mlp(mlp: Any) -> dict:
+        return {"fc_w": _t(mlp.c_fc), "fc_b": mlp.c_fc.bias.detach(), "proj_w": _t(mlp.c_proj),
+                "proj_b": mlp.c_proj.bias.detach()}
+
     def _prepare_block(self, block: Any) -> dict:
         if isinstance(block, GPTBlock):
             return {"kind": "gpt", "attn": self._prepare_attention(block.attn), "ln_1": _ln(block.ln_1),
-                    "ln_2": _ln(block.ln_2), "fc_w": _t(block.mlp.c_fc), "fc_b": block.mlp.c_fc.bias.detach(),
-                    "proj_w": _t(block.mlp.c_proj), "proj_b": block.mlp.c_proj.bias.detach()}
+                    "ln_2": _ln(block.ln_2), "mlp": self._prepare_mlp(block.mlp)}
         assert isinstance(block, AttentionTTTBlock)
         ttt = block.ttt
         D, H, d = ttt.d_model, ttt.n_heads, ttt.head_dim
@@ -171,6 +175,8 @@ class FastActor:
             "o_w": _t(ttt.o_proj), "post_norm": _ln(ttt.post_norm),
             "heads": H, "token_idx": ttt.learnable_token_idx.detach(), "lr_scale": ttt.base_lr / ttt.head_dim,
             "ln_residual": ttt.inner == "ln_residual",
+            "mlp": None if block.mlp is None else self._prepare_mlp(block.mlp),
+            "ln_3": None if block.ln_3 is None else _ln(block.ln_3),
         }
         if ttt.inner == "ln_residual":
             prepared["norm_w"], prepared["norm_w2"] = ttt.ttt_norm_weight.detach(), ttt.ttt_norm_weight.detach().square()
@@ -276,12 +282,18 @@ class FastActor:
             if block["kind"] == "ttt":
                 h = F.layer_norm(h + self._attention(h, block["attn"], masks, n, L), *block["ln_1"])
                 h = F.layer_norm(h + self._ttt(h, block, masks, n, L), *block["ln_2"])
+                if block["mlp"] is not None:
+                    h = F.layer_norm(self._mlp(h, block["mlp"]).add_(h), *block["ln_3"])
             else:
                 h = h + self._attention(F.layer_norm(h, *block["ln_1"]), block["attn"], masks, n, L)
-                y = F.gelu(th.addmm(block["fc_b"], F.layer_norm(h, *block["ln_2"]), block["fc_w"]))
-                h = th.addmm(block["proj_b"], y, block["proj_w"]).add_(h)
+                h = self._mlp(F.layer_norm(h, *block["ln_2"]), block["mlp"]).add_(h)
         hidden = F.layer_norm(h.view(n, L, D)[:, L - 2], *self.ln_f)  # the newest state token
         return th.tanh(th.addmm(self.head_b, hidden, self.head_w)), hidden
+
+    @staticmethod
+    def _mlp(x: th.Tensor, mlp: dict) -> th.Tensor:
+        """GPT-2's feed-forward (``blocks.MLP``, eval: no dropout) of x ``(n*L, D)``."""
+        return th.addmm(mlp["proj_b"], F.gelu(th.addmm(mlp["fc_b"], x, mlp["fc_w"])), mlp["proj_w"])
 
     @staticmethod
     def _attention(x: th.Tensor, attn: dict, masks: dict, n: int, L: int) -> th.Tensor:

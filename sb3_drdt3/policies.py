@@ -55,6 +55,8 @@ class SeqPolicy(BasePolicy):
     :param ttt_inner: TTT inner model, ``"ln_residual"`` (reference TTT-Linear) or ``"wx"`` (paper's f(x)=Wx).
     :param ttt_mini_batch_size: TTT mini-batch size (``None``: the whole 3K-token context, one chunk).
     :param ttt_n_heads: TTT heads (``None``: ``n_heads``, the paper's tied heads).
+    :param block_mlp: append GPT-2's 4x GELU MLP (Add & Norm) to every Attention-TTT block. The paper's
+        block (its Fig. 2) has none; a measured option beyond the paper (``benchmarks/README.md``).
     :param refiner_type: ``"diffusion"`` (DRDT3) or ``None`` (the coarse action is the action: DT3/DT);
         the module it builds is :attr:`refiner`.
     :param n_diffusion_steps: N, the diffusion steps of the refiner.
@@ -84,6 +86,7 @@ class SeqPolicy(BasePolicy):
         ttt_inner: str = "ln_residual",
         ttt_mini_batch_size: int | None = None,
         ttt_n_heads: int | None = None,
+        block_mlp: bool = False,
         refiner_type: str | None = "diffusion",
         n_diffusion_steps: int = 5,
         refiner_kwargs: dict[str, Any] | None = None,
@@ -115,6 +118,7 @@ class SeqPolicy(BasePolicy):
         self.ttt_inner = ttt_inner
         self.ttt_mini_batch_size = ttt_mini_batch_size
         self.ttt_n_heads = ttt_n_heads
+        self.block_mlp = block_mlp
         self.refiner_type = refiner_type
         self.n_diffusion_steps = n_diffusion_steps
         self.refiner_kwargs = dict(refiner_kwargs or {})
@@ -147,6 +151,7 @@ class SeqPolicy(BasePolicy):
             ttt_inner=self.ttt_inner,
             ttt_mini_batch_size=self.ttt_mini_batch_size,
             ttt_n_heads=self.ttt_n_heads,
+            block_mlp=self.block_mlp,
         )
         self.refiner: DiffusionRefiner | None = None
         if self.refiner_type == "diffusion":
@@ -197,6 +202,7 @@ class SeqPolicy(BasePolicy):
             ttt_inner=self.ttt_inner,
             ttt_mini_batch_size=self.ttt_mini_batch_size,
             ttt_n_heads=self.ttt_n_heads,
+            block_mlp=self.block_mlp,
             refiner_type=self.refiner_type,
             n_diffusion_steps=self.n_diffusion_steps,
             refiner_kwargs=self.refiner_kwargs,

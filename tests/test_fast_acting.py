@@ -29,6 +29,7 @@ CONFIGS = {
     "coarse_hidden": {"refiner_condition": "coarse_hidden"},
     "2 heads, 2 layers": {"n_heads": 2, "n_layers": 2},
     "wx inner": {"ttt_inner": "wx"},
+    "block MLP, 2 layers": {"block_mlp": True, "n_layers": 2},
     "plain MLP, 2 refiner blocks": {"refiner_kwargs": {"mlp": "plain", "n_blocks": 2}},
     "no clipping": {"refiner_kwargs": {"clip_denoised": False}},
 }

@@ -25,6 +25,7 @@ def _ttt_block():
 FACTORIES = {
     "attention": lambda: CausalSelfAttention(D, NH, dropout=0.1),
     "attention_ttt": _ttt_block,
+    "attention_ttt_mlp": lambda: AttentionTTTBlock(D, NH, 0.1, {"mini_batch_size": 8}, mlp=True),
     "attention_ttt_wx": lambda: AttentionTTTBlock(D, NH, 0.1, {"inner": "wx", "mini_batch_size": 18}),
     "gpt": lambda: GPTBlock(D, NH, dropout=0.1),
     "attention_mamba": lambda: AttentionMambaBlock(D, NH, dropout=0.1),

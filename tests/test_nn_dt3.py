@@ -74,6 +74,7 @@ def test_token_causality(sequence_model):
         ("attention_ttt", {}),
         ("attention_ttt", {"ttt_mini_batch_size": 4}),
         ("attention_ttt", {"ttt_inner": "wx"}),
+        ("attention_ttt", {"block_mlp": True}),
         ("gpt", {}),
         ("attention_mamba", {}),
     ],
@@ -139,9 +140,10 @@ def test_dt3_learns_to_imitate():
     assert sum(losses[-10:]) / 10 < 0.35 * sum(losses[:10]) / 10
 
 
-@pytest.mark.parametrize("sequence_model", ["attention_ttt", "gpt"])
-def test_init_is_nanogpt_for_every_linear_and_embedding(sequence_model):
-    net = make(sequence_model, embed_dim=64, max_timestep=500)
+@pytest.mark.parametrize("sequence_model, options", [("attention_ttt", {}), ("attention_ttt", {"block_mlp": True}),
+                                                     ("gpt", {})])
+def test_init_is_nanogpt_for_every_linear_and_embedding(sequence_model, options):
+    net = make(sequence_model, embed_dim=64, max_timestep=500, **options)
     checked = 0
     for name, module in net.named_modules():
         if isinstance(module, (torch.nn.Linear, torch.nn.Embedding)):
@@ -152,6 +154,17 @@ def test_init_is_nanogpt_for_every_linear_and_embedding(sequence_model):
             assert bias is None or torch.equal(bias, torch.zeros_like(bias)), name
             checked += 1
     assert checked >= 6  # embeddings (3 Linear + timestep table), attention, head, ...
+
+
+def test_block_mlp_is_an_option_of_the_attention_ttt_block_only():
+    """block_mlp puts GPT-2's MLP (c_fc, c_proj) and a third LayerNorm in every Attention-TTT block; for
+    blocks that have no such slot the option is refused with what to do instead."""
+    net = make("attention_ttt", block_mlp=True)
+    assert all(b.mlp.c_fc.out_features == 4 * 32 and b.ln_3.normalized_shape == (32,) for b in net.blocks)
+    assert all(b.mlp is None and b.ln_3 is None for b in make("attention_ttt").blocks)
+    for other in ("gpt", "attention_mamba"):
+        with pytest.raises(ValueError, match="block_mlp=True.*sequence_model='attention_ttt'"):
+            make(other, block_mlp=True)
 
 
 def test_mamba_keeps_its_own_init():

@@ -34,8 +34,12 @@ def mamba(n_state: int = 16, conv: int = 4) -> int:
     return D * 2 * E + E * conv + E + E * (R + 2 * n_state) + R * E + E + E * n_state + E + E * D
 
 
+def mlp() -> int:
+    return (D * 4 * D + 4 * D) + (4 * D * D + D)
+
+
 def gpt_block() -> int:
-    return 2 * D + attention() + 2 * D + (4 * D * D + 4 * D) + (4 * D * D + D)
+    return 2 * D + attention() + 2 * D + mlp()
 
 
 def refiner(hidden: int = 64, expansion: int = 2, freq: int = 16) -> int:
@@ -62,6 +66,10 @@ def test_parameter_counts_match_closed_form(sequence_model):
     ref = DiffusionRefiner(ACT)
     assert model.num_parameters() == EXPECTED[sequence_model]
     assert num_parameters(ref) == refiner()
+    if sequence_model == "attention_ttt":  # the option beyond the paper: + GPT-2's MLP and its Add & Norm
+        with_mlp = DT3Network(OBS, ACT, context_len=K, embed_dim=D, n_layers=1, n_heads=1, max_timestep=T,
+                              block_mlp=True)  # fmt: skip
+        assert with_mlp.num_parameters() == EXPECTED[sequence_model] + mlp() + 2 * D
     seq, full = model.num_parameters(), model.num_parameters() + num_parameters(ref)
     print(
         f"\n[{sequence_model:>15}] sequence model alone {seq / 1e3:6.1f}K | + refiner {full / 1e3:6.1f}K "

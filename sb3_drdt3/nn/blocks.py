@@ -1,6 +1,7 @@
 """Sequence blocks of DT3 and its ablations. All: ``forward(x (B,L,D), mask (B,L) bool | None) -> (B,L,D)``.
 
-* :class:`AttentionTTTBlock` (DRDT3): masked attention -> Add & Norm -> TTT-Linear -> Add & Norm.
+* :class:`AttentionTTTBlock` (DRDT3): masked attention -> Add & Norm -> TTT-Linear -> Add & Norm
+  (``mlp=True``, beyond the paper: -> GPT-2's 4x GELU MLP -> Add & Norm).
 * :class:`GPTBlock` (Decision Transformer): pre-norm GPT-2 block, attention + 4x GELU MLP.
 * :class:`AttentionMambaBlock` (ablation): masked attention -> Add & Norm -> Mamba -> Add & Norm.
 """
@@ -52,11 +53,17 @@ class AttentionTTTBlock(nn.Module):
     """Post-norm Attention-TTT block (paper Fig. 2): x = LN(x + Attn(x)); x = LN(x + TTT(x)).
 
     ``ttt_kwargs`` go to :class:`TTTLinear` (``mini_batch_size``, ``inner``, ``base_lr``; ``n_heads``
-    defaults to the attention's).
+    defaults to the attention's). ``mlp=True`` (beyond the paper, whose block has no feed-forward: its
+    only per-token non-linearity is TTT's LayerNorm) appends GPT-2's MLP: x = LN(x + MLP(x)).
     """
 
     def __init__(
-        self, d_model: int, n_heads: int, dropout: float = 0.1, ttt_kwargs: dict[str, Any] | None = None
+        self,
+        d_model: int,
+        n_heads: int,
+        dropout: float = 0.1,
+        ttt_kwargs: dict[str, Any] | None = None,
+        mlp: bool = False,
     ) -> None:
         super().__init__()
         ttt_kwargs = {"n_heads": n_heads, **(ttt_kwargs or {})}
@@ -65,10 +72,14 @@ class AttentionTTTBlock(nn.Module):
         self.ttt = TTTLinear(d_model, **ttt_kwargs)
         self.dropout = Dropout(dropout)
         self.ln_2 = nn.LayerNorm(d_model)
+        self.mlp = MLP(d_model, dropout) if mlp else None
+        self.ln_3 = nn.LayerNorm(d_model) if mlp else None
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         x = self.ln_1(x + self.attn(x, mask))
         x = self.ln_2(x + self.dropout(self.ttt(x, mask)))
+        if self.mlp is not None:
+            x = self.ln_3(x + self.mlp(x))
         return x
 
 

@@ -29,6 +29,8 @@ class DT3Network(nn.Module):
             one chunk).
         ttt_n_heads: TTT heads (``None``: as many as the attention's ``n_heads``; the TTT head dim
             ``embed_dim / ttt_n_heads`` sets the inner model's size and its learning-rate scale ``1/d``).
+        block_mlp: append GPT-2's 4x GELU MLP (with Add & Norm) to every Attention-TTT block; beyond
+            the paper, whose block has none (``"attention_ttt"`` only: GPT-2 blocks have theirs).
         max_timestep: size of the timestep table; larger timesteps are clamped to
             ``max_timestep - 1`` (and negative ones to 0).
 
@@ -51,10 +53,17 @@ class DT3Network(nn.Module):
         ttt_mini_batch_size: int | None = None,
         ttt_base_lr: float = 1.0,
         ttt_n_heads: int | None = None,
+        block_mlp: bool = False,
     ) -> None:
         super().__init__()
         if sequence_model not in SEQUENCE_MODELS:
             raise ValueError(f"sequence_model must be one of {SEQUENCE_MODELS}, got {sequence_model!r}")
+        if block_mlp and sequence_model != "attention_ttt":
+            raise ValueError(
+                f"block_mlp=True adds an MLP to the Attention-TTT block; sequence_model={sequence_model!r} has "
+                "no such block (GPT-2 blocks have their MLP already). Use sequence_model='attention_ttt' or "
+                "block_mlp=False."
+            )
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.context_len, self.embed_dim = context_len, embed_dim
         self.max_timestep = max_timestep
@@ -74,7 +83,7 @@ class DT3Network(nn.Module):
                 "base_lr": ttt_base_lr,
                 "n_heads": ttt_n_heads or n_heads,
             }
-            blocks = [AttentionTTTBlock(embed_dim, n_heads, dropout, ttt_kwargs) for _ in range(n_layers)]
+            blocks = [AttentionTTTBlock(embed_dim, n_heads, dropout, ttt_kwargs, block_mlp) for _ in range(n_layers)]
         elif sequence_model == "gpt":
             blocks = [GPTBlock(embed_dim, n_heads, dropout) for _ in range(n_layers)]
         else:
