@@ -91,6 +91,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "drdt3_fp32": ("DRDT3", {"precision": "fp32"}, {}),
     # DT3 trained with DT's loss (MSE, mean over action dimensions): DT vs this isolates the block
     "dt3_l2": ("DT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {}),
+    # the Attention-TTT block with GPT-2's MLP appended (beyond the paper, whose block has no feed-forward)
+    "dt3_mlp": ("DT3", {}, {"block_mlp": True}),
+    "drdt3_mlp": ("DRDT3", {}, {"block_mlp": True}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -99,7 +102,8 @@ RETURN_CONDITIONED = (*VARIANTS, "d3rlpy_dt")
 LABELS = {
     "dt": "DT", "dt3": "DT3", "drdt3": "DRDT3 (paper recipe)", "drdt3_stopgrad": "DRDT3, stop-gradient",
     "drdt3_state": "DRDT3, refiner sees the state", "drdt3_hidden": "DRDT3, refiner sees DT3's hidden state",
-    "drdt3_fp32": "DRDT3 in fp32", "dt3_l2": "DT3 with DT's loss (MSE)", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
+    "drdt3_fp32": "DRDT3 in fp32", "dt3_l2": "DT3 with DT's loss (MSE)",
+    "dt3_mlp": "DT3, block + MLP", "drdt3_mlp": "DRDT3, block + MLP", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
 }
@@ -131,8 +135,11 @@ GRIDS: dict[str, dict] = {
         # the issue's "best variant from step 2" at 3 seeds: by the goal's measure (seed 0 on medium, last
         # checkpoint and mean of the last 3) the refiner that sees the state
         *[("drdt3_state", _HM, s) for s in (1, 2)],
-        *[("drdt3_state", _HMR, s) for s in (0, 1, 2)],
+        *[("drdt3_state", _HMR, s) for s in (0, 1)],
         ("dt3_l2", _HM, 0),
+        # does the missing feed-forward explain the block's worse fit (dt3_l2: 70 % of DT3's)? The block + MLP
+        *[(a, _HM, 0) for a in ("drdt3_mlp", "dt3_mlp")],
+        ("drdt3_state", _HMR, 2),
         # a 4th seed of the three models on medium and medium-replay: more power for the goal's gaps, and 3 seeds
         # with a kept final model (for the 100-episode evaluation) where seed 0's early models were not kept
         *[(a, ds, 3) for ds in (_HM, _HMR) for a in ("dt", "drdt3", "dt3")],
