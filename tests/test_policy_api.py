@@ -15,21 +15,26 @@ from sb3_drdt3.policies import SeqPolicy
 from sb3_drdt3.serialization import UnsafeModelError
 
 
-def make_policy(seed: int = 0) -> SeqPolicy:
+def make_policy(seed: int = 0, **kwargs) -> SeqPolicy:
     th.manual_seed(seed)
     env = gym.make("Pendulum-v1")  # 3-D observation, action in [-2, 2]
     policy = SeqPolicy(env.observation_space, env.action_space, lambda _: 1e-3, context_len=3, embed_dim=16,
-                       max_timestep=20, n_diffusion_steps=2)
+                       max_timestep=20, n_diffusion_steps=2, **kwargs)
     policy.set_statistics(np.array([0.5, -0.5, 1.0]), np.array([2.0, 1.0, 3.0]))
     policy.set_target_return(-50.0)
     return policy
 
 
-def test_policy_file_round_trip(tmp_path: Path) -> None:
-    policy = make_policy()
+@pytest.mark.parametrize("kwargs", [{}, {"block_mlp": True, "refiner_condition": "coarse_state"}])
+def test_policy_file_round_trip(tmp_path: Path, kwargs) -> None:
+    """The architecture options come back with the file (a lost one would build other modules than the
+    saved weights fit, and fail the state-dict check)."""
+    policy = make_policy(**kwargs)
     policy.save(tmp_path / "policy.pth")
     loaded = SeqPolicy.load(tmp_path / "policy.pth", device="cpu")
     assert type(loaded) is SeqPolicy and loaded.context_len == 3 and loaded.max_timestep == 20
+    assert all(getattr(loaded, key) == value for key, value in kwargs.items())
+    assert loaded.state_dict().keys() == policy.state_dict().keys()
     for key, value in policy.state_dict().items():
         assert th.equal(loaded.state_dict()[key], value), key
     obs = np.array([[0.1, 0.2, 0.3], [1.0, -1.0, 0.5]], dtype=np.float32)
