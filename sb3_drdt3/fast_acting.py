@@ -18,7 +18,7 @@ function as :meth:`sb3_drdt3.policies.SeqPolicy.act` (which stays the reference,
 * the input preprocessing in numpy (the same float32 arithmetic as the torch path).
 
 It covers the default architectures (``sequence_model`` ``"attention_ttt"`` with one TTT chunk over
-the whole context, or ``"gpt"``; the adaLN noise approximator, gated or plain MLP). Anything else,
+the whole context, with or without ``block_mlp``, or ``"gpt"``; the adaLN noise approximator, gated or plain MLP). Anything else,
 training mode, autocast or a compiled policy is left to ``act`` (:func:`supported`). The results
 match ``act`` to float rounding (``tests/test_fast_acting.py``), including the stochastic sampler's
 draws: the same ``torch.randn`` call in the same order.

@@ -591,6 +591,7 @@ ABLATIONS = [
     (DRDT3, dict(policy_kwargs=dict(sequence_model="gpt")), (GPTBlock, None, GATED, ADALN, 5, "l1")),
     (DRDT3, dict(policy_kwargs=dict(sequence_model="attention_mamba")), (AttentionMambaBlock, None, GATED, ADALN, 5, "l1")),
     (DRDT3, dict(policy_kwargs=dict(ttt_inner="wx")), (AttentionTTTBlock, "wx", GATED, ADALN, 5, "l1")),
+    (DT3, dict(policy_kwargs=dict(block_mlp=True)), (AttentionTTTBlock, "ln_residual", None, None, 0, "l1")),
     (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(mlp="plain"))), (AttentionTTTBlock, "ln_residual", PLAIN, ADALN, 5, "l1")),
     (DRDT3, dict(policy_kwargs=dict(refiner_kwargs=dict(conditioning="in_context"))),
      (AttentionTTTBlock, "ln_residual", GATED, IN_CONTEXT, 5, "l1")),
@@ -612,6 +613,8 @@ def test_presets_and_ablations_build_and_train(episodes, tmp_path, cls, kwargs, 
     assert blocks and all(type(b) is block for b in blocks)
     if block is AttentionTTTBlock:
         assert all(isinstance(b.ttt, TTTLinear) and b.ttt.inner == inner for b in blocks)
+        block_mlp = kwargs.get("policy_kwargs", {}).get("block_mlp", False)
+        assert all((b.mlp is not None) == block_mlp for b in blocks)
         assert all(hasattr(b.ttt, "ttt_norm_weight") == (inner == "ln_residual") for b in blocks)
     if block is AttentionMambaBlock:
         assert all(isinstance(b.mamba, MambaLayer) for b in blocks)

@@ -90,6 +90,27 @@ def test_fully_padded_rows_and_prefixes_are_finite(name):
     assert all(p.grad is None or torch.isfinite(p.grad).all() for p in block.parameters())
 
 
+def test_block_mlp_appends_an_add_and_norm_mlp():
+    """mlp=True: the paper's block, then x = LN_3(x + MLP(x)) with GPT-2's MLP (Linear 4D, GELU, Linear),
+    computed here from the weights by hand on top of the same block without the MLP."""
+    torch.manual_seed(0)
+    block = AttentionTTTBlock(D, NH, dropout=0.1, ttt_kwargs={"mini_batch_size": 8}, mlp=True).eval()
+    with torch.no_grad():
+        for p in block.parameters():
+            p.add_(0.1 * torch.randn_like(p))  # (LayerNorms off their identity init too)
+    paper = AttentionTTTBlock(D, NH, dropout=0.1, ttt_kwargs={"mini_batch_size": 8}).eval()
+    missing, unexpected = paper.load_state_dict(block.state_dict(), strict=False)
+    assert not missing and sorted({k.split(".")[0] for k in unexpected}) == ["ln_3", "mlp"]
+    x, mask = torch.randn(3, L, D), torch.arange(L) >= torch.tensor([[0], [4], [11]])
+    with torch.no_grad():
+        y = paper(x, mask)
+        fc, proj, ln = block.mlp.c_fc, block.mlp.c_proj, block.ln_3
+        h = 0.5 * (y @ fc.weight.T + fc.bias) * (1 + torch.erf((y @ fc.weight.T + fc.bias) / 2**0.5))
+        z = y + h @ proj.weight.T + proj.bias
+        ref = (z - z.mean(-1, keepdim=True)) / torch.sqrt(z.var(-1, unbiased=False, keepdim=True) + ln.eps)
+        torch.testing.assert_close(block(x, mask), ref * ln.weight + ln.bias, atol=1e-5, rtol=1e-5)
+
+
 def test_attention_never_attends_to_padding():
     """Padded keys get exactly zero weight: real outputs are bitwise unchanged by garbage values."""
     attn = make("attention")

@@ -163,7 +163,7 @@ def test_block_mlp_is_an_option_of_the_attention_ttt_block_only():
     assert all(b.mlp.c_fc.out_features == 4 * 32 and b.ln_3.normalized_shape == (32,) for b in net.blocks)
     assert all(b.mlp is None and b.ln_3 is None for b in make("attention_ttt").blocks)
     for other in ("gpt", "attention_mamba"):
-        with pytest.raises(ValueError, match="block_mlp=True.*sequence_model='attention_ttt'"):
+        with pytest.raises(ValueError, match=f"sequence_model={other!r} has no such block.*Drop block_mlp"):
             make(other, block_mlp=True)
 
 

@@ -72,6 +72,8 @@ class AttentionTTTBlock(nn.Module):
         self.ttt = TTTLinear(d_model, **ttt_kwargs)
         self.dropout = Dropout(dropout)
         self.ln_2 = nn.LayerNorm(d_model)
+        # (plain None attributes when off, not registered None slots: a registered slot would make a strict
+        # load_state_dict accept, and drop, the weights of a block that has the MLP)
         self.mlp = MLP(d_model, dropout) if mlp else None
         self.ln_3 = nn.LayerNorm(d_model) if mlp else None
 

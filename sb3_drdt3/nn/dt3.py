@@ -59,10 +59,11 @@ class DT3Network(nn.Module):
         if sequence_model not in SEQUENCE_MODELS:
             raise ValueError(f"sequence_model must be one of {SEQUENCE_MODELS}, got {sequence_model!r}")
         if block_mlp and sequence_model != "attention_ttt":
+            why = " (GPT-2 blocks have their MLP already: DT needs no block_mlp)" if sequence_model == "gpt" else ""
             raise ValueError(
-                f"block_mlp=True adds an MLP to the Attention-TTT block; sequence_model={sequence_model!r} has "
-                "no such block (GPT-2 blocks have their MLP already). Use sequence_model='attention_ttt' or "
-                "block_mlp=False."
+                f"block_mlp=True adds an MLP to the Attention-TTT block of DT3/DRDT3 (sequence_model='attention_ttt'); "
+                f"sequence_model={sequence_model!r} has no such block{why}. Drop block_mlp, or use DT3/DRDT3 with "
+                "their Attention-TTT blocks."
             )
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.context_len, self.embed_dim = context_len, embed_dim
