@@ -139,6 +139,8 @@ GRIDS: dict[str, dict] = {
         ("dt3_l2", _HM, 0),
         # does the missing feed-forward explain the block's worse fit (dt3_l2: 70 % of DT3's)? The block + MLP
         *[(a, _HM, 0) for a in ("drdt3_mlp", "dt3_mlp")],
+        # is the paper's L1 loss why DT3 ignores the asked return on medium-expert (dt3_l2 follows it on medium)?
+        ("dt3_l2", _HME, 0),
         ("drdt3_state", _HMR, 2),
         # a 4th seed of the three models on medium and medium-replay: more power for the goal's gaps, and 3 seeds
         # with a kept final model (for the 100-episode evaluation) where seed 0's early models were not kept
