@@ -142,6 +142,14 @@ GRIDS: dict[str, dict] = {
         # is the paper's L1 loss why DT3 ignores the asked return on medium-expert (dt3_l2 follows it on medium)?
         ("dt3_l2", _HME, 0),
         ("drdt3_state", _HMR, 2),
+        # the block + MLP fits hopper-medium 10-14 % better than the paper's block from 10k steps on (seed 0): the
+        # issue's seeds for it, DRDT3 first (the goal's algorithm), then DT3
+        *[("drdt3_mlp", _HM, s) for s in (1, 2)],
+        *[("drdt3_mlp", _HMR, s) for s in (0, 1, 2)],
+        ("drdt3_mlp", _HME, 0),
+        *[("dt3_mlp", _HM, s) for s in (1, 2)],
+        *[("dt3_mlp", _HMR, s) for s in (0, 1, 2)],
+        ("dt3_mlp", _HME, 0),
         # a 4th seed of the three models on medium and medium-replay: more power for the goal's gaps, and 3 seeds
         # with a kept final model (for the 100-episode evaluation) where seed 0's early models were not kept
         *[(a, ds, 3) for ds in (_HM, _HMR) for a in ("dt", "drdt3", "dt3")],
