@@ -94,6 +94,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # the Attention-TTT block with GPT-2's MLP appended (beyond the paper, whose block has no feed-forward)
     "dt3_mlp": ("DT3", {}, {"block_mlp": True}),
     "drdt3_mlp": ("DRDT3", {}, {"block_mlp": True}),
+    # both fixes the diagnostics point to: the block + MLP, and the DT3 term as DT's MSE (dt3_l2's loss)
+    "drdt3_mlp_l2": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {"block_mlp": True}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -103,7 +105,8 @@ LABELS = {
     "dt": "DT", "dt3": "DT3", "drdt3": "DRDT3 (paper recipe)", "drdt3_stopgrad": "DRDT3, stop-gradient",
     "drdt3_state": "DRDT3, refiner sees the state", "drdt3_hidden": "DRDT3, refiner sees DT3's hidden state",
     "drdt3_fp32": "DRDT3 in fp32", "dt3_l2": "DT3 with DT's loss (MSE)",
-    "dt3_mlp": "DT3, block + MLP", "drdt3_mlp": "DRDT3, block + MLP", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
+    "dt3_mlp": "DT3, block + MLP", "drdt3_mlp": "DRDT3, block + MLP",
+    "drdt3_mlp_l2": "DRDT3, block + MLP, DT3 term MSE", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
 }
@@ -142,8 +145,10 @@ GRIDS: dict[str, dict] = {
         # is the paper's L1 loss why DT3 ignores the asked return on medium-expert (dt3_l2 follows it on medium)?
         ("dt3_l2", _HME, 0),
         ("drdt3_state", _HMR, 2),
-        # the block + MLP fits hopper-medium 10-14 % better than the paper's block from 10k steps on (seed 0): the
-        # issue's seeds for it, DRDT3 first (the goal's algorithm), then DT3
+        # dt3_l2 on medium-expert scores level with DT (the L1 loss is what breaks DT3 there, seed 0) and the block +
+        # MLP fits hopper-medium 12-13 % better than the paper's block (seed 0): both fixes together first, then the
+        # issue's seeds for the block + MLP, DRDT3 (the goal's algorithm) before DT3
+        *[("drdt3_mlp_l2", ds, 0) for ds in (_HME, _HM, _HMR)],
         *[("drdt3_mlp", _HM, s) for s in (1, 2)],
         *[("drdt3_mlp", _HMR, s) for s in (0, 1, 2)],
         ("drdt3_mlp", _HME, 0),
