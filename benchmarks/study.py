@@ -795,6 +795,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--grid", choices=list(GRIDS), required=True)
     parser.add_argument("--only", nargs="+", help="run only these algorithms of the grid")
+    parser.add_argument("--datasets", nargs="+", choices=sorted(DATASETS),
+                        help="run only the grid's runs on these datasets (with --only, to split one algorithm's runs "
+                             "between processes that never run the same run)")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -835,7 +838,8 @@ def main() -> None:
              target_return=ETA * best[ds], learning_rate=args.learning_rate, warmup_steps=cfg["steps"] // 10,
              context_len=args.context_len, precision=args.precision, compile=args.compile, threads=args.threads,
              **({"n_heads": library_heads()} if algo == "d3rlpy_dt" else {}))  # d3rlpy's DT at our size
-        for algo, ds, seed in cfg["runs"] if not args.only or algo in args.only
+        for algo, ds, seed in cfg["runs"]
+        if (not args.only or algo in args.only) and (not args.datasets or ds in args.datasets)
     ]
     done = {key(r) for r in load_runs(args.out) if "error" not in r}
     specs = [s for s in specs if key(s) not in done]
