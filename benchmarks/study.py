@@ -149,6 +149,9 @@ GRIDS: dict[str, dict] = {
         # MLP fits hopper-medium 12-13 % better than the paper's block (seed 0): both fixes together first, then the
         # issue's seeds for the block + MLP, DRDT3 (the goal's algorithm) before DT3
         *[("drdt3_mlp_l2", ds, 0) for ds in (_HME, _HM, _HMR)],
+        # session 10: the issue's seeds for both fixes together, the only variant that can meet every clause of the
+        # goal (DRDT3 and DRDT3 + MLP keep DT3's L1 term, which breaks medium-expert: DT3 28.8, dt3_l2 90.1, DT 88.0)
+        *[("drdt3_mlp_l2", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
         *[("drdt3_mlp", _HM, s) for s in (1, 2)],
         *[("drdt3_mlp", _HMR, s) for s in (0, 1, 2)],
         ("drdt3_mlp", _HME, 0),
@@ -798,6 +801,7 @@ def main() -> None:
     parser.add_argument("--datasets", nargs="+", choices=sorted(DATASETS),
                         help="run only the grid's runs on these datasets (with --only, to split one algorithm's runs "
                              "between processes that never run the same run)")
+    parser.add_argument("--seeds", nargs="+", type=int, help="run only the grid's runs with these seeds")
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=10_000)
@@ -840,6 +844,7 @@ def main() -> None:
              **({"n_heads": library_heads()} if algo == "d3rlpy_dt" else {}))  # d3rlpy's DT at our size
         for algo, ds, seed in cfg["runs"]
         if (not args.only or algo in args.only) and (not args.datasets or ds in args.datasets)
+        and (not args.seeds or seed in args.seeds)
     ]
     done = {key(r) for r in load_runs(args.out) if "error" not in r}
     specs = [s for s in specs if key(s) not in done]
