@@ -96,6 +96,12 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "drdt3_mlp": ("DRDT3", {}, {"block_mlp": True}),
     # both fixes the diagnostics point to: the block + MLP, and the DT3 term as DT's MSE (dt3_l2's loss)
     "drdt3_mlp_l2": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {"block_mlp": True}),
+    # the same with a stop-gradient between the losses. Per coarse-action element the paper's summed L1 has gradient
+    # zeta sign(e) and a mean-reduced MSE 2 zeta e / act_dim (per step): 0.13x at hopper-medium's error (RMS 0.2), so in
+    # drdt3_mlp_l2 the diffusion loss (already 4-5x the L1 term on DT3's parameters) trains the coarse head almost
+    # alone. Here DT3 trains on its own loss only (what dt3_l2 and dt3_mlp fit) and the refiner on top of it
+    "drdt3_mlp_l2_sg": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean", "refiner_stop_gradient": True},
+                        {"block_mlp": True}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -106,7 +112,8 @@ LABELS = {
     "drdt3_state": "DRDT3, refiner sees the state", "drdt3_hidden": "DRDT3, refiner sees DT3's hidden state",
     "drdt3_fp32": "DRDT3 in fp32", "dt3_l2": "DT3 with DT's loss (MSE)",
     "dt3_mlp": "DT3, block + MLP", "drdt3_mlp": "DRDT3, block + MLP",
-    "drdt3_mlp_l2": "DRDT3, block + MLP, DT3 term MSE", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
+    "drdt3_mlp_l2": "DRDT3, block + MLP, DT3 term MSE",
+    "drdt3_mlp_l2_sg": "DRDT3, block + MLP, DT3 term MSE, stop-gradient", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
 }
@@ -152,6 +159,7 @@ GRIDS: dict[str, dict] = {
         # session 10: the issue's seeds for both fixes together, the only variant that can meet every clause of the
         # goal (DRDT3 and DRDT3 + MLP keep DT3's L1 term, which breaks medium-expert: DT3 28.8, dt3_l2 90.1, DT 88.0)
         *[("drdt3_mlp_l2", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
+        *[("drdt3_mlp_l2_sg", ds, 0) for ds in (_HM, _HME, _HMR)],
         *[("drdt3_mlp", _HM, s) for s in (1, 2)],
         *[("drdt3_mlp", _HMR, s) for s in (0, 1, 2)],
         ("drdt3_mlp", _HME, 0),
