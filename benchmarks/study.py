@@ -96,10 +96,10 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "drdt3_mlp": ("DRDT3", {}, {"block_mlp": True}),
     # both fixes the diagnostics point to: the block + MLP, and the DT3 term as DT's MSE (dt3_l2's loss)
     "drdt3_mlp_l2": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {"block_mlp": True}),
-    # the same with a stop-gradient between the losses. Per coarse-action element the paper's summed L1 has gradient
-    # zeta sign(e) and a mean-reduced MSE 2 zeta e / act_dim (per step): 0.13x at hopper-medium's error (RMS 0.2), so in
-    # drdt3_mlp_l2 the diffusion loss (already 4-5x the L1 term on DT3's parameters) trains the coarse head almost
-    # alone. Here DT3 trains on its own loss only (what dt3_l2 and dt3_mlp fit) and the refiner on top of it
+    # the same with a stop-gradient between the losses. On the sequence model's parameters the diffusion loss's
+    # gradient is 1.0-1.6x the paper's zeta-weighted summed L1 but 3.2-6.0x a zeta-weighted mean-reduced MSE
+    # (benchmarks/loss_balance.py, session 10), so in drdt3_mlp_l2 the diffusion loss steers the coarse head. Here DT3
+    # trains on its own loss only (what dt3_l2 and dt3_mlp fit) and the refiner on top of it
     "drdt3_mlp_l2_sg": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean", "refiner_stop_gradient": True},
                         {"block_mlp": True}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},

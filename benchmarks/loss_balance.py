@@ -1,0 +1,123 @@
+"""How much of the gradient on DRDT3's sequence model comes from each loss term.
+
+DRDT3 minimises ``L = L_diff + zeta * L_dt3``. The sequence model (DT3 and its coarse-action head) gets the
+gradient of both terms; the refiner only the diffusion term's. For a trained model this measures, on the
+sequence model's parameters only, the gradient norm of the diffusion loss and of ``zeta *`` each form of the
+DT3 term (the paper's L1 summed over action dimensions, the old mean-reduced L1, and DT's mean-reduced MSE,
+the ``dt3_loss="l2", dt3_loss_reduction="mean"`` option), their ratio, and the cosine between them. Every
+form is evaluated on the same model and the same batches (dropout off, the diffusion noise fixed per batch),
+whatever loss the model was trained with. Adam normalises each parameter's update, so the *ratio* of the
+terms, not their scale, is what decides which loss steers the shared parameters.
+
+Usage (the models of finished study runs, in the study's run folder)::
+
+    OMP_NUM_THREADS=1 python benchmarks/loss_balance.py --runs-dir /work/main/benchmarks/runs/study \\
+        drdt3__hopper-medium__s1 drdt3_mlp_l2__hopper-medium-expert__s0
+
+Prints a markdown table; ``--out`` also writes it as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import DATASETS  # noqa: E402
+
+import sb3_drdt3  # noqa: E402
+
+FORMS = {"L1, sum (paper)": ("l1", "sum"), "L1, mean": ("l1", "mean"), "MSE, mean (DT's)": ("l2", "mean")}
+
+
+def dt3_term(coarse: th.Tensor, actions: th.Tensor, mask: th.Tensor, loss: str, reduction: str) -> th.Tensor:
+    """The DT3 term as :meth:`DRDT3.compute_losses` defines it, written out here: coarse, actions (B,K,A); mask (B,K)."""
+    real = mask.unsqueeze(-1).to(coarse.dtype)
+    error = (coarse - actions).abs() if loss == "l1" else (coarse - actions).square()
+    per_step = real.sum() * (coarse.shape[-1] if reduction == "mean" else 1)
+    return (error * real).sum() / per_step
+
+
+def flat_grad(loss: th.Tensor, params: list[th.Tensor]) -> th.Tensor:
+    grads = th.autograd.grad(loss, params, retain_graph=True, allow_unused=True)
+    return th.cat([(g if g is not None else th.zeros_like(p)).reshape(-1) for g, p in zip(grads, params)])
+
+
+def measure(run: Path, n_batches: int, batch_size: int, seed: int) -> dict:
+    algo, dataset, _ = run.name.split("__")
+    model = sb3_drdt3.DRDT3.load(run / "model.zip", dataset=DATASETS[dataset], device="cpu", compile=False,
+                                 precision="fp32")
+    policy = model.policy
+    if policy.refiner is None:
+        raise SystemExit(f"{run.name}: not a DRDT3 model (no refiner)")
+    policy.set_training_mode(False)  # dropout off: the same function for every term
+    refiner_params = {id(p) for p in policy.refiner.parameters()}
+    params = [p for p in policy.parameters() if p.requires_grad and id(p) not in refiner_params]
+    buffer = model.setup_dataset()
+    rng = np.random.default_rng(seed)
+    grads: dict[str, list[th.Tensor]] = {"diffusion": [], **{f: [] for f in FORMS}}
+    for i in range(n_batches):
+        batch = buffer.sample(batch_size, model.context_len, rng=rng)
+        states, actions, rtg, timesteps, mask = policy.batch_to_tensors(batch)
+        coarse, condition = policy.coarse_and_condition(states, actions, rtg, timesteps, mask)
+        th.manual_seed(seed + i)  # (the diffusion step and noise of this batch)
+        grads["diffusion"].append(flat_grad(policy.refiner.loss(actions[:, -1], condition[:, -1]), params))
+        for form, (loss, reduction) in FORMS.items():
+            term = model.dt3_loss_coef * dt3_term(coarse.float(), actions, mask, loss, reduction)
+            grads[form].append(flat_grad(term, params))
+    mean = {k: th.stack(v).mean(0) for k, v in grads.items()}  # the gradient of the loss over all batches
+    diff = mean["diffusion"]
+    step = json.loads((run / "progress.json").read_text())["curve"][-1]["step"]
+    row = dict(run=run.name, step=step, algo=algo, dataset=dataset, zeta=model.dt3_loss_coef,
+               trained_with=f"{model.dt3_loss}, {model.dt3_loss_reduction}",
+               stop_gradient=bool(model.refiner_stop_gradient), n_batches=n_batches, batch_size=batch_size,
+               diffusion_norm=float(diff.norm()))
+    for form in FORMS:
+        g = mean[form]
+        row[form] = dict(norm=float(g.norm()), diffusion_over_term=float(diff.norm() / g.norm()),
+                         cosine=float(th.nn.functional.cosine_similarity(diff, g, dim=0)))
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    head = ("| run | trained with | diffusion / zeta L1-sum | diffusion / zeta L1-mean | diffusion / zeta MSE-mean "
+            "| cosine (diffusion, L1-sum) | cosine (diffusion, MSE-mean) |")
+    lines = [head, "|---|---|---|---|---|---|---|"]
+    mse = "MSE, mean (DT's)"
+    for r in rows:
+        sg = ", stop-gradient" if r["stop_gradient"] else ""
+        lines.append(f"| {r['run']} (step {r['step']}) | {r['trained_with']}{sg} | "
+                     + " | ".join(f"{r[f]['diffusion_over_term']:.2f}x" for f in FORMS)
+                     + f" | {r['L1, sum (paper)']['cosine']:.2f} | {r[mse]['cosine']:.2f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", help="run folder names (algo__dataset__sN) under --runs-dir")
+    parser.add_argument("--runs-dir", type=Path, default=Path(__file__).resolve().parent / "runs" / "study" / "main")
+    parser.add_argument("--batches", type=int, default=8)
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    runs_dir = args.runs_dir / "main" if (args.runs_dir / "main").is_dir() else args.runs_dir
+    rows = [measure(runs_dir / name, args.batches, args.batch_size, args.seed) for name in args.runs]
+    print(f"gradient on the sequence model's parameters, {args.batches} batches of {args.batch_size} (seed {args.seed}), "
+          "dropout off, fp32:\n")
+    print(table(rows))
+    if args.out:
+        args.out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
