@@ -51,13 +51,14 @@ def flat_grad(loss: th.Tensor, params: list[th.Tensor]) -> th.Tensor:
     return th.cat([(g if g is not None else th.zeros_like(p)).reshape(-1) for g, p in zip(grads, params)])
 
 
-def measure(run: Path, n_batches: int, batch_size: int, seed: int) -> dict:
-    algo, dataset, _ = run.name.split("__")
-    model = sb3_drdt3.DRDT3.load(run / "model.zip", dataset=DATASETS[dataset], device="cpu", compile=False,
-                                 precision="fp32")
+def balance(model, n_batches: int, batch_size: int, seed: int) -> dict[str, th.Tensor]:
+    """The gradients on ``model``'s sequence model (every parameter but the refiner's), each averaged over
+    ``n_batches`` windows of its dataset: ``"diffusion"`` of the diffusion loss (what it would be even where the
+    model was trained with a stop-gradient), and one per :data:`FORMS` entry of ``zeta *`` that DT3 term.
+    Dropout off; batch ``i``'s diffusion steps and noise come from ``torch.manual_seed(seed + i)``."""
     policy = model.policy
     if policy.refiner is None:
-        raise SystemExit(f"{run.name}: not a DRDT3 model (no refiner)")
+        raise ValueError("not a DRDT3 model (no refiner): there is no second loss to compare with")
     policy.set_training_mode(False)  # dropout off: the same function for every term
     refiner_params = {id(p) for p in policy.refiner.parameters()}
     params = [p for p in policy.parameters() if p.requires_grad and id(p) not in refiner_params]
@@ -73,7 +74,15 @@ def measure(run: Path, n_batches: int, batch_size: int, seed: int) -> dict:
         for form, (loss, reduction) in FORMS.items():
             term = model.dt3_loss_coef * dt3_term(coarse.float(), actions, mask, loss, reduction)
             grads[form].append(flat_grad(term, params))
-    mean = {k: th.stack(v).mean(0) for k, v in grads.items()}  # the gradient of the loss over all batches
+    return {k: th.stack(v).mean(0) for k, v in grads.items()}
+
+
+def measure(run: Path, n_batches: int, batch_size: int, seed: int) -> dict:
+    """:func:`balance` for the model in study run folder ``run`` (``algo__dataset__sN``): norms, ratios, cosines."""
+    algo, dataset, _ = run.name.split("__")
+    model = sb3_drdt3.DRDT3.load(run / "model.zip", dataset=DATASETS[dataset], device="cpu", compile=False,
+                                 precision="fp32")
+    mean = balance(model, n_batches, batch_size, seed)
     diff = mean["diffusion"]
     step = json.loads((run / "progress.json").read_text())["curve"][-1]["step"]
     row = dict(run=run.name, step=step, algo=algo, dataset=dataset, zeta=model.dt3_loss_coef,

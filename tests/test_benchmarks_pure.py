@@ -309,3 +309,32 @@ def test_final_evaluation_asks_for_100_fresh_episodes_at_the_runs_target(study):
             assert ("stochastic_returns" in out) is (refiner is not None)
     assert calls == [(100, 20_000, 3611.0, True), (100, 20_000, 3611.0, True), (100, 20_000, 3611.0, False)]
     assert spec["eval_episodes"] == 10  # the run's own spec is left as it was
+
+
+@pytest.mark.parametrize("loss,reduction", [("l1", "sum"), ("l1", "mean"), ("l2", "mean")])
+def test_loss_balance_splits_the_training_loss_gradient_into_its_two_terms(loss, reduction):
+    """benchmarks/loss_balance.py: the diffusion gradient plus the DT3 term's (in the form the model trains with)
+    is the gradient of DRDT3's own training loss on the sequence model, batch by batch (same windows, noise, eval mode)."""
+    import torch as th
+    from toys import tiny_model
+
+    spec = importlib.util.spec_from_file_location("benchmark_loss_balance", SCORES_PY.parent / "loss_balance.py")
+    lb = importlib.util.module_from_spec(spec)
+    with mock.patch.dict(os.environ):
+        spec.loader.exec_module(lb)
+    model = tiny_model(dt3_loss=loss, dt3_loss_reduction=reduction, dt3_loss_coef=0.3, precision="fp32")
+    form = next(f for f, v in lb.FORMS.items() if v == (loss, reduction))
+    split = lb.balance(model, n_batches=2, batch_size=8, seed=5)
+
+    policy = model.policy
+    refiner = {id(p) for p in policy.refiner.parameters()}
+    params = [p for p in policy.parameters() if p.requires_grad and id(p) not in refiner]
+    buffer, rng, total = model.setup_dataset(), np.random.default_rng(5), []
+    for i in range(2):
+        tensors = policy.batch_to_tensors(buffer.sample(8, model.context_len, rng=rng))
+        th.manual_seed(5 + i)
+        grads = th.autograd.grad(model.compute_losses(*tensors)["loss"], params, allow_unused=True)
+        total.append(th.cat([(g if g is not None else th.zeros_like(p)).reshape(-1) for g, p in zip(grads, params)]))
+    expected = th.stack(total).mean(0)
+    th.testing.assert_close(split["diffusion"] + split[form], expected, rtol=1e-4, atol=1e-7)
+    assert split["diffusion"].norm() > 0 and split[form].norm() > 0
