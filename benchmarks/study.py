@@ -155,11 +155,12 @@ GRIDS: dict[str, dict] = {
         # dt3_l2 on medium-expert scores level with DT (the L1 loss is what breaks DT3 there, seed 0) and the block +
         # MLP fits hopper-medium 12-13 % better than the paper's block (seed 0): both fixes together first, then the
         # issue's seeds for the block + MLP, DRDT3 (the goal's algorithm) before DT3
-        *[("drdt3_mlp_l2", ds, 0) for ds in (_HME, _HM, _HMR)],
-        # session 10: the issue's seeds for both fixes together, the only variant that can meet every clause of the
-        # goal (DRDT3 and DRDT3 + MLP keep DT3's L1 term, which breaks medium-expert: DT3 28.8, dt3_l2 90.1, DT 88.0)
-        *[("drdt3_mlp_l2", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
+        ("drdt3_mlp_l2", _HME, 0),
+        # session 10: drdt3_mlp_l2 scored 50.0 on medium-expert (DT 88.0, dt3_l2 90.1), and there the diffusion loss's
+        # gradient on the sequence model is 3.7x its MSE term's (loss_balance.py): the same fixes with a stop-gradient,
+        # so that DT3 trains on its own loss as dt3_l2 does, first (medium-expert is where the goal fails worst)
         *[("drdt3_mlp_l2_sg", ds, 0) for ds in (_HM, _HME, _HMR)],
+        *[("drdt3_mlp_l2", ds, 0) for ds in (_HM, _HMR)],
         *[("drdt3_mlp", _HM, s) for s in (1, 2)],
         *[("drdt3_mlp", _HMR, s) for s in (0, 1, 2)],
         ("drdt3_mlp", _HME, 0),
