@@ -14,7 +14,7 @@ Usage (the models of finished study runs, in the study's run folder)::
     OMP_NUM_THREADS=1 python benchmarks/loss_balance.py --runs-dir /work/main/benchmarks/runs/study \\
         drdt3__hopper-medium__s1 drdt3_mlp_l2__hopper-medium-expert__s0
 
-Prints a markdown table; ``--out`` also writes it as JSON.
+Prints a markdown table; ``--out x.json`` also writes the rows to ``x.json`` and the table to ``x.md``.
 """
 
 from __future__ import annotations
@@ -121,11 +121,14 @@ def main() -> None:
     th.set_num_threads(1)
     runs_dir = args.runs_dir / "main" if (args.runs_dir / "main").is_dir() else args.runs_dir
     rows = [measure(runs_dir / name, args.batches, args.batch_size, args.seed) for name in args.runs]
-    print(f"gradient on the sequence model's parameters, {args.batches} batches of {args.batch_size} (seed {args.seed}), "
-          "dropout off, fp32:\n")
-    print(table(rows))
-    if args.out:
+    text = (f"Gradient on the sequence model's parameters (all but the refiner's), mean over {args.batches} batches "
+            f"of {args.batch_size} windows (seed {args.seed}), dropout off, fp32; `benchmarks/loss_balance.py`. "
+            "Each ratio is the norm of the diffusion loss's gradient over that of zeta x the DT3 term in that form, "
+            "on the same model.\n\n" + table(rows) + "\n")
+    print(text)
+    if args.out:  # the rows as JSON, the table next to it as markdown
         args.out.write_text(json.dumps(rows, indent=1))
+        args.out.with_suffix(".md").write_text(text)
 
 
 if __name__ == "__main__":

@@ -160,6 +160,8 @@ GRIDS: dict[str, dict] = {
         # gradient on the sequence model is 3.7x its MSE term's (loss_balance.py): the same fixes with a stop-gradient,
         # so that DT3 trains on its own loss as dt3_l2 does, first (medium-expert is where the goal fails worst)
         *[("drdt3_mlp_l2_sg", ds, 0) for ds in (_HM, _HME, _HMR)],
+        # and at the seeds (its coarse head fit hopper-medium better than DT's by 6000 steps at seed 0)
+        *[("drdt3_mlp_l2_sg", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
         *[("drdt3_mlp_l2", ds, 0) for ds in (_HM, _HMR)],
         *[("drdt3_mlp", _HM, s) for s in (1, 2)],
         *[("drdt3_mlp", _HMR, s) for s in (0, 1, 2)],
