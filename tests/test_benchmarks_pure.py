@@ -311,30 +311,53 @@ def test_final_evaluation_asks_for_100_fresh_episodes_at_the_runs_target(study):
     assert spec["eval_episodes"] == 10  # the run's own spec is left as it was
 
 
+@pytest.fixture(scope="module")
+def loss_balance():
+    spec = importlib.util.spec_from_file_location("benchmark_loss_balance", SCORES_PY.parent / "loss_balance.py")
+    module = importlib.util.module_from_spec(spec)
+    with mock.patch.dict(os.environ):
+        spec.loader.exec_module(module)
+    return module
+
+
 @pytest.mark.parametrize("loss,reduction", [("l1", "sum"), ("l1", "mean"), ("l2", "mean")])
-def test_loss_balance_splits_the_training_loss_gradient_into_its_two_terms(loss, reduction):
-    """benchmarks/loss_balance.py: the diffusion gradient plus the DT3 term's (in the form the model trains with)
-    is the gradient of DRDT3's own training loss on the sequence model, batch by batch (same windows, noise, eval mode)."""
+def test_loss_balance_splits_the_training_loss_gradient_into_its_two_terms(loss_balance, loss, reduction):
+    """benchmarks/loss_balance.py: the diffusion gradient plus the DT3 term's (in the form the model trains with) is
+    the gradient of DRDT3's own training loss on the sequence model (DT3), batch by batch: same windows, same
+    diffusion noise, dropout off (the model has dropout, so a training-mode pass would differ)."""
     import torch as th
     from toys import tiny_model
 
-    spec = importlib.util.spec_from_file_location("benchmark_loss_balance", SCORES_PY.parent / "loss_balance.py")
-    lb = importlib.util.module_from_spec(spec)
-    with mock.patch.dict(os.environ):
-        spec.loader.exec_module(lb)
-    model = tiny_model(dt3_loss=loss, dt3_loss_reduction=reduction, dt3_loss_coef=0.3, precision="fp32")
-    form = next(f for f, v in lb.FORMS.items() if v == (loss, reduction))
-    split = lb.balance(model, n_batches=2, batch_size=8, seed=5)
+    model = tiny_model(dt3_loss=loss, dt3_loss_reduction=reduction, dt3_loss_coef=0.3, precision="fp32",
+                       policy_kwargs=dict(dropout=0.1))
+    form = next(f for f, v in loss_balance.FORMS.items() if v == (loss, reduction))
+    split = loss_balance.balance(model, n_batches=2, batch_size=8, seed=5)
+    assert model.policy.training  # (its mode is restored)
 
     policy = model.policy
-    refiner = {id(p) for p in policy.refiner.parameters()}
-    params = [p for p in policy.parameters() if p.requires_grad and id(p) not in refiner]
+    params = list(policy.dt3.parameters())  # the sequence model: what both losses reach
     buffer, rng, total = model.setup_dataset(), np.random.default_rng(5), []
+    policy.set_training_mode(False)
     for i in range(2):
         tensors = policy.batch_to_tensors(buffer.sample(8, model.context_len, rng=rng))
         th.manual_seed(5 + i)
         grads = th.autograd.grad(model.compute_losses(*tensors)["loss"], params, allow_unused=True)
         total.append(th.cat([(g if g is not None else th.zeros_like(p)).reshape(-1) for g, p in zip(grads, params)]))
-    expected = th.stack(total).mean(0)
-    th.testing.assert_close(split["diffusion"] + split[form], expected, rtol=1e-4, atol=1e-7)
+    th.testing.assert_close(split["diffusion"] + split[form], th.stack(total), rtol=1e-4, atol=1e-7)
     assert split["diffusion"].norm() > 0 and split[form].norm() > 0
+
+
+def test_loss_balance_expected_gradient_removes_the_batch_noise(loss_balance):
+    """|E g| from noisy draws g_i = mu + noise: the plain norm of the mean keeps trace(Cov)/n, the estimate does not."""
+    import torch as th
+
+    gen = th.Generator().manual_seed(0)
+    mu_a, mu_b = th.zeros(400), th.zeros(400)
+    mu_a[0], mu_b[0], mu_b[1] = 1.0, 2.0, 2.0  # |mu_a| 1, |mu_b| 2.83, cosine 0.707
+    a = mu_a + 3.0 * th.randn(4000, 400, generator=gen)  # noise trace 3600 per draw: 9x the signal / n = 4000
+    b = mu_b + 0.1 * th.randn(4000, 400, generator=gen)
+    out = loss_balance.compare(a, b)
+    assert out["expected"] == pytest.approx(1.0 / 8**0.5, rel=0.1)
+    assert out["cosine"] == pytest.approx(0.5**0.5, abs=0.1)
+    assert float(a.mean(0).norm() / b.mean(0).norm()) > 1.3 * out["expected"]  # what the naive norm would say
+    assert out["per_step"] == pytest.approx((1 + 3600) ** 0.5 / (8 + 4) ** 0.5, rel=0.02)
