@@ -96,10 +96,11 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     "drdt3_mlp": ("DRDT3", {}, {"block_mlp": True}),
     # both fixes the diagnostics point to: the block + MLP, and the DT3 term as DT's MSE (dt3_l2's loss)
     "drdt3_mlp_l2": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {"block_mlp": True}),
-    # the same with a stop-gradient between the losses. On the sequence model's parameters the diffusion loss's
-    # gradient is 1.0-1.6x the paper's zeta-weighted summed L1 but 3.2-6.0x a zeta-weighted mean-reduced MSE
-    # (benchmarks/loss_balance.py, session 10), so in drdt3_mlp_l2 the diffusion loss steers the coarse head. Here DT3
-    # trains on its own loss only (what dt3_l2 and dt3_mlp fit) and the refiner on top of it
+    # the same with a stop-gradient between the losses. Per training step, the diffusion loss's gradient on the
+    # sequence model is 1.6-2.3x the paper's zeta-weighted summed L1 term's but 6.5-10.7x a zeta-weighted mean-reduced
+    # MSE's (expected gradients: 0.6-1.2x and 1.4-4.7x, cosines +0.3 to +0.9; results/loss_balance.md, 12 trained
+    # models), so in drdt3_mlp_l2 the diffusion loss dominates what the coarse head gets. Here DT3 trains on its own
+    # loss only, as dt3_l2 does, and the refiner on top of it
     "drdt3_mlp_l2_sg": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean", "refiner_stop_gradient": True},
                         {"block_mlp": True}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
@@ -157,8 +158,9 @@ GRIDS: dict[str, dict] = {
         # issue's seeds for the block + MLP, DRDT3 (the goal's algorithm) before DT3
         ("drdt3_mlp_l2", _HME, 0),
         # session 10: drdt3_mlp_l2 scored 50.0 on medium-expert (DT 88.0, dt3_l2 90.1), and there the diffusion loss's
-        # gradient on the sequence model is 3.7x its MSE term's (loss_balance.py): the same fixes with a stop-gradient,
-        # so that DT3 trains on its own loss as dt3_l2 does, first (medium-expert is where the goal fails worst)
+        # gradient on the sequence model is 8.0x its MSE term's per step (4.4x expected; loss_balance.py): the same fixes
+        # with a stop-gradient, so that DT3 trains on its own loss as dt3_l2 does, first (medium-expert is where the
+        # goal fails worst)
         *[("drdt3_mlp_l2_sg", ds, 0) for ds in (_HM, _HME, _HMR)],
         # and at the issue's seeds (its coarse head fit hopper-medium better than DT's by 6000 steps at seed 0)
         *[("drdt3_mlp_l2_sg", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
