@@ -103,6 +103,8 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # loss only, as dt3_l2 does, and the refiner on top of it
     "drdt3_mlp_l2_sg": ("DRDT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean", "refiner_stop_gradient": True},
                         {"block_mlp": True}),
+    # drdt3_mlp_l2_sg's sequence model trained alone (DT3, block + MLP, DT's MSE)
+    "dt3_mlp_l2": ("DT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {"block_mlp": True}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -114,7 +116,8 @@ LABELS = {
     "drdt3_fp32": "DRDT3 in fp32", "dt3_l2": "DT3 with DT's loss (MSE)",
     "dt3_mlp": "DT3, block + MLP", "drdt3_mlp": "DRDT3, block + MLP",
     "drdt3_mlp_l2": "DRDT3, block + MLP, DT3 term MSE",
-    "drdt3_mlp_l2_sg": "DRDT3, block + MLP, DT3 term MSE, stop-gradient", "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
+    "drdt3_mlp_l2_sg": "DRDT3, block + MLP, DT3 term MSE, stop-gradient", "dt3_mlp_l2": "DT3, block + MLP, MSE",
+    "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
 }
@@ -164,6 +167,9 @@ GRIDS: dict[str, dict] = {
         *[("drdt3_mlp_l2_sg", ds, 0) for ds in (_HM, _HME, _HMR)],
         # and at the seeds (its coarse head fit hopper-medium better than DT's by 6000 steps at seed 0)
         *[("drdt3_mlp_l2_sg", ds, s) for s in (1, 2) for ds in (_HM, _HMR)],
+        # its sequence model alone (DT3 with the block + MLP and DT's MSE loss), for the goal's "DT3 >= DT"
+        *[("dt3_mlp_l2", ds, s) for s in (0, 1, 2) for ds in (_HM, _HMR)],
+        ("dt3_mlp_l2", _HME, 0),
         *[("drdt3_mlp_l2", ds, 0) for ds in (_HM, _HMR)],
         *[("drdt3_mlp", _HM, s) for s in (1, 2)],
         *[("drdt3_mlp", _HMR, s) for s in (0, 1, 2)],
