@@ -453,6 +453,31 @@ def gap_noise(runs: list[dict], dataset: str, seeds: list[int], value=last_score
     return float(np.sqrt(sum(s**2 / n for s in spread.values())))
 
 
+def tail_mean(run: dict, tail: int = 3) -> float:
+    """The mean score of the run's last ``tail`` evaluations (the report's less noisy companion of the last)."""
+    return float(np.mean([p["normalized_mean"] for p in run["curve"][-tail:]]))
+
+
+def score_gap(runs: list[dict], dataset: str, algos: tuple[str, str], tail: int = 3) -> dict:
+    """mean(``algos[0]``) - mean(``algos[1]``) over the seeds both have on ``dataset``: ``seeds``, and for each of
+    ``last``, ``best`` and ``tail`` (the mean of the last ``tail`` evaluations) the gap and its standard error
+    (``<name>_se``, :func:`gap_noise`; NaN where it does not apply)."""
+    seeds = sorted({r["seed"] for r in _per_seed(runs, algos[0], dataset)}
+                   & {r["seed"] for r in _per_seed(runs, algos[1], dataset)})
+    out: dict = {"seeds": seeds}
+    for name, value in (("last", last_score), ("best", lambda r: r["best_normalized_mean"]),
+                        ("tail", lambda r: tail_mean(r, tail))):
+        per = [[value(r) for r in _per_seed(runs, a, dataset) if r["seed"] in seeds] for a in algos]
+        out[name] = float(np.mean(per[0]) - np.mean(per[1])) if seeds else float("nan")
+        out[f"{name}_se"] = gap_noise(runs, dataset, seeds, value, algos) if seeds else float("nan")
+    return out
+
+
+def _fmt_gap(gap: dict, name: str) -> str:
+    se = gap[f"{name}_se"]
+    return f"{gap[name]:+.1f}" + (f" ± {se:.1f}" if np.isfinite(se) else "")
+
+
 def final_score(run: dict) -> float:
     """The final model's score on the :data:`FINAL_EPISODES` fresh episodes."""
     return run["final_eval"]["normalized_mean"]
@@ -594,17 +619,25 @@ def write_report(runs: list[dict], grid: str) -> None:
                   f"| dataset | seeds (both) | last ± SE | best ± SE | mean of last {tail} ± SE |",
                   "|---|---|---|---|---|"]
         for ds in datasets:
-            seeds = sorted({r["seed"] for r in _per_seed(sel, first, ds)} & {r["seed"] for r in _per_seed(sel, second, ds)})
-            if not seeds:
-                continue
-
-            def gap(value, ds: str = ds, seeds: list = seeds, pair: tuple = (first, second)) -> str:
-                per = {a: [value(r) for r in _per_seed(sel, a, ds) if r["seed"] in seeds] for a in pair}
-                noise = gap_noise(sel, ds, seeds, value, pair)
-                return f"{np.mean(per[pair[0]]) - np.mean(per[pair[1]]):+.1f}" + (f" ± {noise:.1f}" if np.isfinite(noise) else "")
-
-            lines.append(f"| {ds} | {len(seeds)} | {gap(last_score)} | {gap(lambda r: r['best_normalized_mean'])} | "
-                         f"{gap(lambda r: float(np.mean([p['normalized_mean'] for p in r['curve'][-tail:]])))} |")
+            gap = score_gap(sel, ds, (first, second), tail)
+            if gap["seeds"]:
+                lines.append(f"| {ds} | {len(gap['seeds'])} | " + " | ".join(_fmt_gap(gap, n) for n in ("last", "best", "tail"))
+                             + " |")
+        lines.append("")
+    others = [a for a in algos if a != "dt" and "dt" in algos]
+    if others:  # the goal's measure for every algorithm, so that a recommended variant can be read off
+        lines += [f"## Every algorithm minus DT (last ± SE / best ± SE / mean of last {tail} ± SE, over the seeds "
+                  "both have; the goal asks a DRDT3 recipe for >= +10 on medium and medium-replay at 3 seeds and "
+                  ">= 0 on medium-expert, and DT3 >= DT)", "",
+                  "| algorithm | " + " | ".join(datasets) + " |", "|---|" + "---|" * len(datasets)]
+        for algo in others:
+            cells = []
+            for ds in datasets:
+                gap = score_gap(sel, ds, (algo, "dt"), tail)
+                cells.append(" / ".join(_fmt_gap(gap, n) for n in ("last", "best", "tail"))
+                             + f" ({len(gap['seeds'])} seed{'s' if len(gap['seeds']) > 1 else ''})"
+                             if gap["seeds"] else "—")
+            lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
         lines.append("")
     if pairs:
         lines += ["SE: one standard error of the gap at this many seeds, sqrt(s_1^2 / n + s_2^2 / n), "

@@ -361,3 +361,21 @@ def test_loss_balance_expected_gradient_removes_the_batch_noise(loss_balance):
     assert out["cosine"] == pytest.approx(0.5**0.5, abs=0.1)
     assert float(a.mean(0).norm() / b.mean(0).norm()) > 1.3 * out["expected"]  # what the naive norm would say
     assert out["per_step"] == pytest.approx((1 + 3600) ** 0.5 / (8 + 4) ** 0.5, rel=0.02)
+
+
+def test_score_gap_is_over_the_seeds_both_algorithms_have(study):
+    """variant - DT of the last, best and mean-of-last-3 scores, from the seeds both ran only (here 1 and 2)."""
+    def rec(algo, seed, curve):
+        r = study_run(algo, seed, curve[-1], curve)
+        r["best_normalized_mean"] = max(curve)
+        return r
+
+    runs = [rec("x", 0, [99.0, 99.0, 99.0, 99.0]), rec("x", 1, [10.0, 50.0, 20.0, 30.0]),
+            rec("x", 2, [0.0, 40.0, 40.0, 10.0]), rec("dt", 1, [5.0, 5.0, 5.0, 5.0]), rec("dt", 2, [1.0, 30.0, 2.0, 3.0])]
+    gap = study.score_gap(runs, "hopper-medium", ("x", "dt"))
+    assert gap["seeds"] == [1, 2]
+    assert gap["last"] == pytest.approx((30 + 10) / 2 - (5 + 3) / 2)
+    assert gap["best"] == pytest.approx((50 + 40) / 2 - (5 + 30) / 2)
+    assert gap["tail"] == pytest.approx((100 / 3 + 90 / 3) / 2 - (15 / 3 + 35 / 3) / 2)
+    assert np.isfinite(gap["last_se"]) and not np.isfinite(gap["best_se"])  # (2 seeds: the last has a lower bound only)
+    assert study.score_gap(runs, "hopper-medium-replay", ("x", "dt"))["seeds"] == []
