@@ -18,13 +18,19 @@ SCORES_PY = Path(__file__).resolve().parents[1] / "benchmarks" / "scores.py"
 HOPPER_RANDOM, HOPPER_EXPERT = -20.272305, 3234.3
 
 
-@pytest.fixture(scope="module")
-def scores():
-    spec = importlib.util.spec_from_file_location("benchmark_scores", SCORES_PY)
+def load_script(name: str):
+    """benchmarks/<name>.py as a module (as ``benchmark_<name>``), leaving os.environ as it was (the scripts set
+    OMP_NUM_THREADS for their own runs)."""
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", SCORES_PY.parent / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
-    with mock.patch.dict(os.environ):  # the script sets OMP_NUM_THREADS for its own runs
+    with mock.patch.dict(os.environ):
         spec.loader.exec_module(module)
     return module
+
+
+@pytest.fixture(scope="module")
+def scores():
+    return load_script("scores")
 
 
 def run(algo: str, seed: int, normalized_mean: float, **extra) -> dict:
@@ -99,11 +105,7 @@ def test_write_table(scores, tmp_path):
 
 @pytest.fixture(scope="module")
 def study():
-    spec = importlib.util.spec_from_file_location("benchmark_study", SCORES_PY.parent / "study.py")
-    module = importlib.util.module_from_spec(spec)
-    with mock.patch.dict(os.environ):
-        spec.loader.exec_module(module)
-    return module
+    return load_script("study")
 
 
 def study_run(algo: str, seed: int, last: float, curve: list[float]) -> dict:
@@ -190,10 +192,7 @@ def common():
 
     sys.path.insert(0, str(SCORES_PY.parent))
     try:
-        spec = importlib.util.spec_from_file_location("benchmark_common", SCORES_PY.parent / "common.py")
-        module = importlib.util.module_from_spec(spec)
-        with mock.patch.dict(os.environ):
-            spec.loader.exec_module(module)
+        module = load_script("common")
     finally:
         sys.path.remove(str(SCORES_PY.parent))
     return module
@@ -313,11 +312,7 @@ def test_final_evaluation_asks_for_100_fresh_episodes_at_the_runs_target(study):
 
 @pytest.fixture(scope="module")
 def loss_balance():
-    spec = importlib.util.spec_from_file_location("benchmark_loss_balance", SCORES_PY.parent / "loss_balance.py")
-    module = importlib.util.module_from_spec(spec)
-    with mock.patch.dict(os.environ):
-        spec.loader.exec_module(module)
-    return module
+    return load_script("loss_balance")
 
 
 @pytest.mark.parametrize("loss,reduction", [("l1", "sum"), ("l1", "mean"), ("l2", "mean")])
