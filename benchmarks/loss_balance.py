@@ -143,7 +143,8 @@ def table(rows: list[dict]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", help="run folder names (algo__dataset__sN) under --runs-dir")
-    parser.add_argument("--runs-dir", type=Path, default=Path(__file__).resolve().parent / "runs" / "study" / "main")
+    parser.add_argument("--runs-dir", type=Path, default=Path(__file__).resolve().parent / "runs" / "study",
+                        help="the study's --runs-dir (its main/ folder is used where it has one)")
     parser.add_argument("--batches", type=int, default=16)
     parser.add_argument("--batch-size", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)

@@ -606,8 +606,7 @@ def write_report(runs: list[dict], grid: str) -> None:
               f"differ by {np.median(jumps):.0f} points (median), up to {max(jumps):.0f})", "",
               "| algorithm | " + " | ".join(datasets) + " |", "|---|" + "---|" * len(datasets)]
     for algo in algos:
-        cells = [_fmt([float(np.mean([p["normalized_mean"] for p in r["curve"][-tail:]]))
-                       for r in _per_seed(sel, algo, ds)]) for ds in datasets]
+        cells = [_fmt([tail_mean(r, tail) for r in _per_seed(sel, algo, ds)]) for ds in datasets]
         lines.append(f"| {LABELS.get(algo, algo)} | " + " | ".join(cells) + " |")
     lines.append("")
     pairs = [(pair, title) for pair, title in (
