@@ -12,7 +12,9 @@ directly on the data, with no model trained: the held-out R^2 of a least-squares
 An 80/20 split of the steps (seed 0). The gain of the third row over the second is what return
 conditioning has to work with (a quadratic probe: a lower bound on what a network could extract, but
 the same probe for every dataset). Also printed: the correlation of an episode's return with its
-length (Hopper pays about 1 per step alive: return is mostly survival time).
+length (Hopper pays about 1 per step alive: return is mostly survival time), and how the episodes'
+D4RL-normalised returns are spread (mean, percentiles, the share that reach ``FULL_SCORE``): the
+score a policy gets by cloning the typical episode is the median, not the mean.
 
     python benchmarks/rtg_information.py   # writes results/rtg_information.md (seconds)
 """
@@ -44,10 +46,20 @@ def held_out_r2(features: np.ndarray, targets: np.ndarray, train: np.ndarray, te
     return float(1.0 - residual.var(axis=0).sum() / targets[test].var(axis=0).sum())
 
 
+FULL_SCORE = 90.0  # a D4RL-normalised Hopper return this high means the hopper did not fall
+
+
+def return_spread(scores: np.ndarray) -> dict[str, float]:
+    """Mean, 10th / 50th / 90th percentile, best, and share >= ``FULL_SCORE`` of episodes' normalised returns."""
+    p10, p50, p90 = np.percentile(scores, [10, 50, 90])
+    return {"mean": float(scores.mean()), "p10": float(p10), "median": float(p50), "p90": float(p90),
+            "best": float(scores.max()), "full": float((scores >= FULL_SCORE).mean())}
+
+
 def main() -> None:
     from sb3_drdt3.data import load_trajectories
 
-    rows = []
+    rows, spreads = [], []
     for name in ("hopper-medium", "hopper-medium-replay", "hopper-medium-expert"):
         buf = load_trajectories(DATASETS[name])
         states = (buf.observations - buf.obs_mean) / buf.obs_std
@@ -58,6 +70,7 @@ def main() -> None:
         r2 = [held_out_r2(quadratic(*cols), actions, train, test) for cols in ((states,), (states, t), (states, t, rtg))]
         corr = float(np.corrcoef(buf.episode_returns, buf.episode_lengths)[0, 1])
         rows.append((name, buf.n_steps, *r2, corr))
+        spreads.append((name, buf.n_episodes, return_spread(buf.normalized_score(buf.episode_returns))))
         print(f"{name}: R^2 state {r2[0]:.3f}, + timestep {r2[1]:.3f}, + return-to-go {r2[2]:.3f}; "
               f"corr(return, length) {corr:.2f}", flush=True)
     lines = ["# What the return-to-go tells about the action (`benchmarks/rtg_information.py`)", "",
@@ -67,6 +80,11 @@ def main() -> None:
              "|---|---|---|---|---|---|---|"]
     lines += [f"| {n} | {steps} | {a:.3f} | {b:.3f} | {c:.3f} | {c - b:+.3f} | {corr:.2f} |"
               for n, steps, a, b, c, corr in rows]
+    lines += ["", f"The episodes' D4RL-normalised returns (what cloning the typical episode scores is the median; "
+              f"'full': the share of episodes scoring >= {FULL_SCORE:.0f}, i.e. not falling):", "",
+              "| dataset | episodes | mean | 10th pct | median | 90th pct | best | full |", "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {n} | {eps} | {r['mean']:.1f} | {r['p10']:.1f} | {r['median']:.1f} | {r['p90']:.1f} | {r['best']:.1f} "
+              f"| {100 * r['full']:.0f} % |" for n, eps, r in spreads]
     (ROOT / "results" / "rtg_information.md").write_text("\n".join(lines) + "\n")
 
 

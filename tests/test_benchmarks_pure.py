@@ -230,6 +230,20 @@ def test_rtg_information_probe_sees_a_quadratic_dependence_and_not_noise():
     assert module.held_out_r2(module.quadratic(s, g), a, train, test) > module.held_out_r2(module.quadratic(s), a, train, test) + 0.1  # (g^2 is 1/7 of the variance)
 
 
+def test_return_spread_reads_the_typical_episode_not_the_mean():
+    """A dataset where most episodes fall early and a few run to the end: the median is the falls' level, the
+    mean sits between the modes, and 'full' counts the episodes at or above FULL_SCORE (checked by hand)."""
+    module = load_script("rtg_information")
+    scores = np.array([35.0] * 7 + [40.0] + [100.0, 110.0])  # 7 falls, one a bit later, 2 full episodes
+    spread = module.return_spread(scores)
+    assert spread["median"] == 35.0 and spread["best"] == 110.0
+    assert spread["mean"] == pytest.approx((7 * 35 + 40 + 100 + 110) / 10)
+    assert spread["full"] == pytest.approx(2 / 10)
+    assert spread["p10"] == 35.0
+    assert spread["p90"] == pytest.approx(101.0)  # linear interpolation: position 0.9 * 9 = 8.1 of the sorted scores
+    assert module.return_spread(np.array([module.FULL_SCORE]))["full"] == 1.0  # the threshold itself counts
+
+
 def test_gpu_speed_table_gives_the_speed_up_over_fp32_eager_of_the_same_model_and_batch():
     spec = importlib.util.spec_from_file_location("benchmark_gpu_speed", SCORES_PY.parent / "gpu_speed.py")
     module = importlib.util.module_from_spec(spec)
