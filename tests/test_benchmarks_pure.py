@@ -217,9 +217,7 @@ def test_conditioning_diagnostic_is_zero_for_a_model_blind_to_the_return(common)
 def test_rtg_information_probe_sees_a_quadratic_dependence_and_not_noise():
     """held_out_r2 of the quadratic probe: ~1 for an action that is a quadratic function of the inputs, ~0 for
     an action independent of them, and adding an informative column raises it (the 'RTG adds' column)."""
-    spec = importlib.util.spec_from_file_location("benchmark_rtg", SCORES_PY.parent / "rtg_information.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("rtg_information")
     rng = np.random.default_rng(0)
     n = 4000
     s, g = rng.normal(size=(n, 3)), rng.normal(size=(n, 1))
@@ -245,9 +243,7 @@ def test_return_spread_reads_the_typical_episode_not_the_mean():
 
 
 def test_gpu_speed_table_gives_the_speed_up_over_fp32_eager_of_the_same_model_and_batch():
-    spec = importlib.util.spec_from_file_location("benchmark_gpu_speed", SCORES_PY.parent / "gpu_speed.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("gpu_speed")
 
     def cell(model, batch, precision, compile, walls):
         return {"model": model, "batch": batch, "precision": precision, "compile": compile, "warmup_s": 1.0,
