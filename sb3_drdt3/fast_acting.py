@@ -70,6 +70,14 @@ def fast_actor(policy: Any) -> FastActor | None:
     return actor
 
 
+def forget_fast_actor(policy: Any) -> None:
+    """Drop ``policy``'s :class:`FastActor` (its prepared weights): the next eager ``predict`` prepares them
+    again from the parameters. The policy's own optimizer calls this after every step (a step post-hook),
+    since an in-place update that moves no version counter (the fused AdamW step on CPU, writes through
+    ``.data``) is invisible to the actor's own check."""
+    _ACTORS.pop(policy, None)
+
+
 def _t(linear: th.nn.Linear) -> th.Tensor:
     """A Linear's weight ``(out, in)`` as a contiguous ``(in, out)`` matrix for ``addmm``."""
     return linear.weight.detach().t().contiguous()
@@ -84,7 +92,10 @@ class FastActor:
     """Acts for a :class:`~sb3_drdt3.policies.SeqPolicy` from its numpy context; see the module docstring.
 
     Call it under ``torch.inference_mode()``. Prepared weights are rebuilt whenever a parameter or
-    buffer of the policy changes (training, ``load_state_dict``, ``set_statistics``, ``.to``).
+    buffer of the policy moves its version counter or is replaced (``load_state_dict``, ``set_statistics``,
+    ``.to``, most in-place updates), and after every step of the policy's own optimizer (the fused AdamW
+    step moves no version counter: :func:`forget_fast_actor`). A parameter updated by other means that
+    move no version counter (another fused optimizer, ``p.data`` writes) needs ``forget_fast_actor(policy)``.
     """
 
     def __init__(self, policy: Any) -> None:

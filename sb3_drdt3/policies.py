@@ -28,7 +28,7 @@ from sb3_drdt3 import context as seq_context
 from sb3_drdt3.compiling import compile_method
 from sb3_drdt3.context import SeqContext  # (importable from here too, as before the context module)
 from sb3_drdt3.data import check_action_space, flatten_observation, flatten_space
-from sb3_drdt3.fast_acting import fast_actor
+from sb3_drdt3.fast_acting import fast_actor, forget_fast_actor
 from sb3_drdt3.nn import DiffusionRefiner, DT3Network
 from sb3_drdt3.serialization import load_policy_file
 from sb3_drdt3.wrappers import get_prev_rewards
@@ -174,6 +174,14 @@ class SeqPolicy(BasePolicy):
         if self.optimizer_class in (th.optim.Adam, th.optim.AdamW):
             kwargs.setdefault("fused", True)  # one kernel for all parameters: ~4x faster steps on CPU
         self.optimizer = self.optimizer_class(groups, lr=lr_schedule(1), **kwargs)  # type: ignore[call-arg]
+        # Eager predict acts on weights prepared from the parameters (sb3_drdt3/fast_acting.py), rebuilt when a
+        # version counter moves; the fused AdamW step updates in place without moving them, so every step of
+        # this optimizer also drops the prepared weights.
+        self.optimizer.register_step_post_hook(self._weights_stepped)
+
+    def _weights_stepped(self, optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
+        """The optimizer's step post-hook: the next eager ``predict`` prepares its weights again."""
+        forget_fast_actor(self)
 
     @classmethod
     def load(cls, path: str | Any, device: th.device | str = "auto") -> SeqPolicy:  # type: ignore[override]

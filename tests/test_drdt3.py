@@ -341,6 +341,21 @@ def test_save_load_round_trip_gives_identical_actions(episodes, tmp_path):
     th.testing.assert_close(loaded.policy.obs_mean, model.policy.obs_mean)
 
 
+@pytest.mark.parametrize("cls", [DT, DRDT3])
+def test_predict_between_learn_calls_acts_on_the_current_weights(episodes, tmp_path, cls):
+    """Acting, training on, acting again (what EvalCallback does): the second rollout is the trained
+    model's, the same as a copy saved and loaded after training (which has never acted before)."""
+    model = make_model(episodes, cls=cls)
+    model.learn(20)
+    first = rollout_actions(model)
+    model.learn(40, reset_num_timesteps=False)
+    model.save(tmp_path / "m")
+    fresh = cls.load(tmp_path / "m")
+    expected = rollout_actions(fresh)
+    assert not np.allclose(first, expected)
+    np.testing.assert_allclose(rollout_actions(model), expected, rtol=0, atol=1e-6)
+
+
 class RecordLearningRate(BaseCallback):
     """The learning rate of every gradient step, by step number (1-based)."""
 

@@ -151,6 +151,42 @@ def test_prepared_weights_follow_updates():
     np.testing.assert_allclose(after, module_act(policy, context, True, seed=0), rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_prepared_weights_follow_the_policys_own_optimizer(fused):
+    """Steps of the policy's own optimizer between two acting calls are picked up, the default fused
+    AdamW included (its CPU step updates the parameters in place without moving their version counters,
+    so the actor's own check cannot see it). Reference: the module path on the trained weights."""
+    policy = make_policy()
+    policy.optimizer = th.optim.AdamW(policy.parameters(), lr=1e-2, fused=fused)
+    policy.optimizer.register_step_post_hook(policy._weights_stepped)
+    context = random_context(policy, 3)
+    with th.inference_mode():
+        before = fast_actor(policy)(context, True).double()
+    policy.train()
+    for _ in range(3):
+        policy.optimizer.zero_grad()
+        sum(p.square().sum() for p in policy.parameters()).backward()  # moves every parameter
+        policy.optimizer.step()
+    policy.eval()
+    with th.inference_mode():
+        after = fast_actor(policy)(context, True).double()
+    reference = module_act(policy, context, True, seed=0)
+    assert not th.allclose(before, reference)
+    np.testing.assert_allclose(after, reference, rtol=0, atol=1e-5)
+
+
+def test_the_default_optimizer_is_fused_and_hooked():
+    """The policy's default optimizer is the fused AdamW whose steps the test above must survive."""
+    policy = make_policy()
+    assert policy.optimizer.defaults["fused"] is True
+    with th.inference_mode():
+        fast_actor(policy)(random_context(policy, 2), True)
+    policy.optimizer.step()  # (no gradients: nothing moves, but the step hook runs)
+    from sb3_drdt3.fast_acting import _ACTORS
+
+    assert policy not in _ACTORS
+
+
 def test_prepared_weights_follow_replaced_tensors():
     """Parameters replaced by other tensors (``load_state_dict(assign=True)``: nothing is updated in
     place, so no version counter moves) are picked up too, as is a replaced submodule."""
