@@ -31,6 +31,7 @@ from stable_baselines3.common.callbacks import (
     ProgressBarCallback,
 )
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
@@ -275,10 +276,10 @@ class DRDT3(BaseAlgorithm):
         self._load_legacy_attributes()
         self._amp_dtype = self._resolve_precision()
         self._compiled_losses = None
-        self.set_random_seed(self.seed)
-        policy_kwargs = dict(self.policy_kwargs)
-        policy_kwargs.setdefault("max_timestep", self._default_max_timestep())
-        self.policy_kwargs = policy_kwargs
+        BaseAlgorithm.set_random_seed(self, self.seed)  # (not ours: that would also restart `_rng`, restored by load)
+        self.policy_kwargs = {**self.policy_kwargs}
+        self.policy_kwargs.setdefault("max_timestep", self._default_max_timestep())
+        policy_kwargs = dict(self.policy_kwargs)  # (the stored kwargs keep `optimizer_kwargs` for rebuilds and zips)
         optimizer_kwargs = dict(policy_kwargs.pop("optimizer_kwargs", None) or {})
         optimizer_kwargs.setdefault("weight_decay", self.weight_decay)
         self.policy = self.policy_class(  # type: ignore[assignment]
@@ -341,19 +342,28 @@ class DRDT3(BaseAlgorithm):
             self.dataset = source
             self._buffer = self._load_dataset(source)
         buffer = self._get_buffer()
-        if (
-            not bool(self.policy.stats_initialized)
-            and not self._max_timestep_given
-            and buffer.max_timestep != self.policy.max_timestep
-        ):
-            target = None if self._target_return_rule else self.target_return
-            self.policy_kwargs["max_timestep"] = int(buffer.max_timestep)
-            self._setup_model()
-            if target is not None:
-                self.policy.set_target_return(target)
+        if self._timestep_table_is_a_guess() and buffer.max_timestep != self.policy.max_timestep:
+            self._rebuild_policy(buffer.max_timestep)
         self._init_from_buffer(buffer)
         self._dataset_ready = True
         return buffer
+
+    def _timestep_table_is_a_guess(self) -> bool:
+        """Whether the policy's timestep table still has its guessed size (untrained, no data seen, no
+        ``max_timestep`` asked for): the dataset or incoming weights may resize it."""
+        return not bool(self.policy.stats_initialized) and not getattr(self, "_max_timestep_given", False)
+
+    def _rebuild_policy(self, max_timestep: int) -> None:
+        """Build the (untrained) policy again with a timestep table of ``max_timestep`` rows, keeping an
+        asked target return and a ``policy.compile()`` done on the old one."""
+        target = None if self._target_return_rule else self.target_return
+        compiled = getattr(self.policy, "_compiled_call_impl", None) is not None
+        self.policy_kwargs["max_timestep"] = int(max_timestep)
+        self._setup_model()
+        if target is not None:
+            self.policy.set_target_return(target)
+        if compiled and not self.compile:
+            self.policy.compile()
 
     def _load_dataset(self, source: Any) -> TrajectoryBuffer:
         if isinstance(source, TrajectoryBuffer):
@@ -484,7 +494,7 @@ class DRDT3(BaseAlgorithm):
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: int | None = 1000,
-        tb_log_name: str = "DRDT3",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfDRDT3:
@@ -493,7 +503,8 @@ class DRDT3(BaseAlgorithm):
         :param total_timesteps: gradient steps (one callback ``on_step`` each).
         :param callback: SB3 callback(s): EvalCallback, CheckpointCallback, ... all work.
         :param log_interval: dump the logger every this many gradient steps (``None`` or 0: never).
-        :param tb_log_name: TensorBoard run name.
+        :param tb_log_name: TensorBoard run name (default: the algorithm's class name, ``"DRDT3"``, ``"DT3"``
+            or ``"DT"``, as SB3's algorithms use theirs).
         :param reset_num_timesteps: start the step count at 0 (False: continue it).
         :param progress_bar: show a tqdm/rich progress bar.
 
@@ -507,7 +518,7 @@ class DRDT3(BaseAlgorithm):
         """
         buffer = self.setup_dataset()
         total_timesteps, callback = self._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+            total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
         callback.on_training_start(locals(), globals())
         start = time.time()
@@ -662,6 +673,31 @@ class DRDT3(BaseAlgorithm):
         given as ``rewards`` ``(n_envs,)``, the rewards of the previous step.
         """
         return self.policy.predict(observation, state, episode_start, deterministic, rewards=rewards)
+
+    def set_random_seed(self, seed: int | None = None) -> None:
+        """SB3's ``set_random_seed`` (torch, numpy, ``random``, the env's action space), and also this model's
+        own generator, which draws the training windows and the seeds of dropout and diffusion noise: so
+        ``set_random_seed(s)`` before ``learn`` makes the training reproducible, as with SB3's algorithms."""
+        super().set_random_seed(seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | os.PathLike | io.BufferedIOBase | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """SB3's ``set_parameters`` (a zip or ``get_parameters()``'s dict). A model that has not seen its data
+        yet (before the first ``learn`` or ``setup_dataset``) still has a guessed timestep table; it is
+        first rebuilt at the incoming weights' size, so weights move into a fresh model built with the same
+        arguments."""
+        params = (load_path_or_dict if isinstance(load_path_or_dict, dict)
+                  else load_from_zip_file(load_path_or_dict, device=device, load_data=False)[1])
+        table = (params.get("policy") or {}).get("dt3.embed_timestep.weight")
+        if table is not None and self._timestep_table_is_a_guess() and table.shape[0] != self.policy.max_timestep:
+            self._rebuild_policy(table.shape[0])
+        super().set_parameters(params, exact_match=exact_match, device=device)
 
     def _excluded_save_params(self) -> list[str]:
         # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)

@@ -356,6 +356,64 @@ def test_predict_between_learn_calls_acts_on_the_current_weights(episodes, tmp_p
     np.testing.assert_allclose(rollout_actions(model), expected, rtol=0, atol=1e-6)
 
 
+def test_optimizer_kwargs_survive_the_policy_rebuild_and_the_zip(episodes, tmp_path):
+    """The first learn() rebuilds the policy at the dataset's episode length (the toy env has no time
+    limit, so the model guessed 1000): the asked optimizer settings are those of the rebuilt optimizer,
+    of the saved kwargs and of a model rebuilt from them."""
+    asked = dict(betas=(0.5, 0.6), eps=1e-3, fused=False)
+    model = make_model(episodes, policy_kwargs=dict(optimizer_kwargs=asked))
+    assert model.policy.max_timestep == 1000
+    model.learn(2)
+    assert model.policy.max_timestep == EP_LEN  # (rebuilt)
+    group = model.policy.optimizer.param_groups[0]
+    assert (tuple(group["betas"]), group["eps"], group["fused"]) == ((0.5, 0.6), 1e-3, False)
+    model.save(tmp_path / "m")
+    loaded = DRDT3.load(tmp_path / "m")
+    assert loaded.policy_kwargs["optimizer_kwargs"]["eps"] == 1e-3
+    rebuilt = DRDT3("MlpSeqPolicy", ToyTargetEnv(), policy_kwargs=loaded.policy_kwargs)
+    group = rebuilt.policy.optimizer.param_groups[0]
+    assert (tuple(group["betas"]), group["eps"], group["fused"]) == ((0.5, 0.6), 1e-3, False)
+
+
+def test_set_random_seed_reseeds_training(episodes):
+    """As with SB3's algorithms, ``set_random_seed(s)`` before ``learn`` fixes the training that follows
+    (the window sampling and the noise seeds included), whatever the constructor's seed was."""
+
+    def trained(later_seed: int) -> th.Tensor:
+        model = make_model(episodes, seed=0, policy_kwargs=dict(dropout=0.1))
+        model.set_random_seed(later_seed)
+        model.learn(5)
+        return flat_params(model)
+
+    assert th.equal(trained(1), trained(1))
+    assert not th.equal(trained(1), trained(2))
+
+
+def test_set_parameters_into_a_fresh_model_before_learn(episodes):
+    """Weights move into a model built with the same arguments before it has seen its data (its
+    timestep table is still the guessed size): the model takes the weights' size and acts as the
+    trained one; a policy compiled before the first learn() stays compiled through the rebuild."""
+    trained = make_model(episodes)
+    trained.learn(20)
+    fresh = make_model(episodes)
+    assert fresh.policy.max_timestep != trained.policy.max_timestep
+    fresh.set_parameters(trained.get_parameters())
+    np.testing.assert_array_equal(rollout_actions(fresh), rollout_actions(trained))
+    fresh.learn(1)  # (its data now set up: no second rebuild drops the weights)
+    assert fresh.policy.max_timestep == trained.policy.max_timestep
+    compiled = make_model(episodes)
+    compiled.policy.compile()
+    compiled.learn(1)  # rebuilds the policy at the dataset's episode length
+    assert compiled.policy.max_timestep == EP_LEN
+    assert getattr(compiled.policy, "_compiled_call_impl", None) is not None
+
+
+@pytest.mark.parametrize("cls", [DRDT3, DT3, DT])
+def test_tensorboard_runs_are_named_after_the_algorithm(episodes, tmp_path, cls):
+    make_model(episodes, cls=cls, tensorboard_log=str(tmp_path)).learn(2)
+    assert sorted(path.name for path in tmp_path.iterdir()) == [f"{cls.__name__}_1"]
+
+
 class RecordLearningRate(BaseCallback):
     """The learning rate of every gradient step, by step number (1-based)."""
 
