@@ -187,6 +187,9 @@ class DRDT3(BaseAlgorithm):
     ) -> None:
         if refiner is not _UNSET:
             refiner_type = refiner
+        if isinstance(context_len, bool) or not isinstance(context_len, (int, np.integer)) or context_len < 1:
+            raise ValueError(f"context_len (K, the steps of history the model sees) must be an int >= 1, got "
+                             f"{context_len!r} (the paper and this package use 6).")
         if dt3_loss not in ("l1", "l2", None):
             raise ValueError(f"dt3_loss must be 'l1', 'l2' or None, got {dt3_loss!r}.")
         if refiner_type not in ("diffusion", None):

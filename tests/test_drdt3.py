@@ -798,6 +798,12 @@ def test_refiner_stop_gradient_keeps_the_diffusion_loss_out_of_the_sequence_mode
         make_model(episodes, refiner_stop_gradient=True, dt3_loss=None)
 
 
+@pytest.mark.parametrize("k", [0, -2, 2.5])
+def test_bad_context_len_is_named(episodes, k):
+    with pytest.raises(ValueError, match="context_len"):
+        make_model(episodes, context_len=k)
+
+
 def test_bad_input_errors(episodes):
     with pytest.raises(ValueError, match="Box action space"):
         DRDT3("MlpSeqPolicy", gym.make("CartPole-v1"), dataset=episodes)
