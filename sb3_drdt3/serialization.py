@@ -263,8 +263,7 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
             "types DRDT3 saves (gymnasium spaces, SB3 schedules, numpy arrays and generators, "
             "SeqPolicy classes), and unpickling it could run arbitrary code. If you trust the file's "
             f"origin, load it with `DRDT3.load(path, trusted=True)`; or {replace} (a schedule function "
-            "saved as learning_rate: custom_objects={'learning_rate': 1e-4, 'lr_schedule': lambda _: "
-            "1e-4}). A SeqPolicy subclass of your own is allowed once its module is imported."
+            "saved as learning_rate: custom_objects={'learning_rate': 1e-4}). A SeqPolicy subclass of your own is allowed once its module is imported."
         )
 
 
@@ -509,6 +508,10 @@ def prepare_load(
     if trusted:
         return io.BytesIO(raw), custom_objects
     decoded: dict[str, Any] = dict(custom_objects or {})
+    if "learning_rate" in decoded:
+        # `lr_schedule` is rebuilt from `learning_rate` when the model is set up: a replaced learning rate
+        # replaces the saved schedule too (which would be the saved function's wrapper).
+        decoded.setdefault("lr_schedule", None)
     for key, item in data.items():
         if key in decoded or not (isinstance(item, dict) and ":serialized:" in item):
             continue

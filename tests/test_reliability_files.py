@@ -206,6 +206,9 @@ def test_schedule_functions_need_the_opt_in(tmp_path):
     assert DRDT3.load(tmp_path / "m", trusted=True).learning_rate(0.5) == pytest.approx(5e-4)
     lr = {"learning_rate": 1e-4, "lr_schedule": lambda _: 1e-4}
     assert DRDT3.load(tmp_path / "m", custom_objects=lr).lr_schedule(1.0) == 1e-4
+    # The learning rate alone replaces the saved schedule too (it is rebuilt from the learning rate).
+    loaded = DRDT3.load(tmp_path / "m", custom_objects={"learning_rate": 2e-4})
+    assert loaded.lr_schedule(1.0) == loaded.lr_schedule(0.1) == 2e-4
 
 
 # ---------------------------------------------------------------------------- corrupt files
