@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -110,6 +111,7 @@ class SeqPolicy(BasePolicy):
         self.act_dim = int(np.prod(action_space.shape))
         self.context_len = context_len
         self.max_timestep = max_timestep
+        self._warned_stateless = False  # (predict warns once when called without its state mid-episode)
         self.embed_dim = embed_dim
         self.n_layers = n_layers
         self.n_heads = n_heads
@@ -409,6 +411,15 @@ class SeqPolicy(BasePolicy):
         _check_finite_observations(obs)
 
         if state is None:
+            if rewards is not None and not self._warned_stateless and np.any(np.asarray(rewards) != 0):
+                self._warned_stateless = True
+                warnings.warn(
+                    "predict() got state=None with the previous step's rewards (non-zero): every call without "
+                    "the returned state starts a new context, so the model acts without its history and its "
+                    "return-to-go. Pass the state back, as with RecurrentPPO: `action, state = "
+                    "model.predict(obs, state=state, episode_start=dones)` (None only at an episode's start).",
+                    stacklevel=2,
+                )
             context = self.initial_context(n_envs)
         else:
             context = _checked_context(state, n_envs, self.context_len, self.obs_dim, self.act_dim)

@@ -95,3 +95,24 @@ def test_window_mask_marks_the_last_lengths_slots() -> None:
     policy = make_policy()  # K = 3
     expected = np.array([[False, False, False], [False, False, True], [False, True, True], [True, True, True]])
     np.testing.assert_array_equal(policy._window_mask(np.array([0, 1, 2, 3])), expected)
+
+
+def test_predict_without_the_state_mid_episode_warns_once() -> None:
+    """``action, _ = model.predict(obs)`` in a loop (SB3's feed-forward habit) restarts the context at
+    every step: the first call after a step, whose rewards are non-zero, warns once; passing the state
+    back, as evaluate_policy does, never warns."""
+    import warnings
+
+    obs_space, act_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32), gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    obs = np.zeros((2, 3), np.float32)
+    for pass_state in (True, False):
+        policy = SeqPolicy(obs_space, act_space, lambda _: 1e-3, embed_dim=16)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            _, state = policy.predict(obs, None, np.ones(2, bool), rewards=np.zeros(2))  # an episode's start
+            for _ in range(3):
+                _, new_state = policy.predict(obs, state if pass_state else None, np.zeros(2, bool),
+                                              rewards=np.ones(2))
+                state = new_state
+        messages = [str(w.message) for w in caught if "state=None" in str(w.message)]
+        assert len(messages) == (0 if pass_state else 1)
