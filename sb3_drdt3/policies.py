@@ -411,7 +411,7 @@ class SeqPolicy(BasePolicy):
         _check_finite_observations(obs)
 
         if state is None:
-            if rewards is not None and not self._warned_stateless and np.any(np.asarray(rewards) != 0):
+            if not self._warned_stateless and _mid_episode(rewards, episode_start, n_envs):
                 self._warned_stateless = True
                 warnings.warn(
                     "predict() got state=None with the previous step's rewards (non-zero): every call without "
@@ -596,6 +596,20 @@ def _check_finite_observations(obs: np.ndarray) -> None:
         "It would poison the env's K-step context and every later action of the episode, so it was "
         "not used. Fix the environment (or clip its observations in a wrapper) before predict."
     )
+
+
+def _mid_episode(rewards: Any, episode_start: Any, n_envs: int) -> bool:
+    """Whether some env of a ``predict`` call has a non-zero previous reward and no episode start asked
+    for (a step from the middle of an episode); False for inputs of the wrong size (checked later)."""
+    try:
+        rewards = np.asarray(rewards, dtype=np.float64).reshape(-1) if rewards is not None else None
+        starts = np.zeros(n_envs, bool) if episode_start is None else np.asarray(episode_start).reshape(-1)
+        if rewards is None or rewards.size != n_envs or starts.size != n_envs:
+            return False
+        with np.errstate(invalid="ignore"):
+            return bool(np.any((rewards != 0) & ~starts.astype(bool)))
+    except (TypeError, ValueError):  # (bad inputs get their own errors below)
+        return False
 
 
 def _episode_start_flags(episode_start: Any, n_envs: int) -> np.ndarray:

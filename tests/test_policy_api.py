@@ -99,20 +99,27 @@ def test_window_mask_marks_the_last_lengths_slots() -> None:
 
 def test_predict_without_the_state_mid_episode_warns_once() -> None:
     """``action, _ = model.predict(obs)`` in a loop (SB3's feed-forward habit) restarts the context at
-    every step: the first call after a step, whose rewards are non-zero, warns once; passing the state
-    back, as evaluate_policy does, never warns."""
+    every step: the first such call after a step (non-zero previous rewards, no episode start) warns,
+    once; passing the state back, as evaluate_policy does, or asking for episode starts never warns."""
     import warnings
 
     obs_space, act_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32), gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
     obs = np.zeros((2, 3), np.float32)
-    for pass_state in (True, False):
+
+    def warnings_of(loop: str) -> int:
         policy = SeqPolicy(obs_space, act_space, lambda _: 1e-3, embed_dim=16)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            _, state = policy.predict(obs, None, np.ones(2, bool), rewards=np.zeros(2))  # an episode's start
+            _, state = policy.predict(obs, None, None, rewards=np.zeros(2))  # after reset: zero rewards
             for _ in range(3):
-                _, new_state = policy.predict(obs, state if pass_state else None, np.zeros(2, bool),
-                                              rewards=np.ones(2))
-                state = new_state
-        messages = [str(w.message) for w in caught if "state=None" in str(w.message)]
-        assert len(messages) == (0 if pass_state else 1)
+                if loop == "state passed back":
+                    _, state = policy.predict(obs, state, np.zeros(2, bool), rewards=np.ones(2))
+                elif loop == "no state":
+                    policy.predict(obs, rewards=np.ones(2))
+                else:  # every step asked to start an episode (its rewards are ignored)
+                    policy.predict(obs, None, np.ones(2, bool), rewards=np.ones(2))
+        return sum("state=None" in str(w.message) for w in caught)
+
+    assert warnings_of("state passed back") == 0
+    assert warnings_of("every step a start") == 0
+    assert warnings_of("no state") == 1
