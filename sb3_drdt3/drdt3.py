@@ -45,6 +45,7 @@ from sb3_drdt3.data import (
     load_trajectories,
 )
 from sb3_drdt3.data.checks import actions_outside
+from sb3_drdt3.fast_acting import forget_fast_actor
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
 from sb3_drdt3.serialization import atomic_target, prepare_load
 from sb3_drdt3.wrappers import VecRewardFeedback
@@ -361,12 +362,13 @@ class DRDT3(BaseAlgorithm):
         asked target return and a ``policy.compile()`` done on the old one."""
         target = None if self._target_return_rule else self.target_return
         compiled = getattr(self.policy, "_compiled_call_impl", None) is not None
+        compile_kwargs = getattr(self.policy, "_compile_kwargs", {})
         self.policy_kwargs["max_timestep"] = int(max_timestep)
         self._setup_model()
         if target is not None:
             self.policy.set_target_return(target)
         if compiled and not self.compile:
-            self.policy.compile()
+            self.policy.compile(**compile_kwargs)
 
     def _load_dataset(self, source: Any) -> TrajectoryBuffer:
         if isinstance(source, TrajectoryBuffer):
@@ -578,6 +580,7 @@ class DRDT3(BaseAlgorithm):
         losses["loss"].backward()
         grad_norm = th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
         policy.optimizer.step()
+        forget_fast_actor(policy)  # (also for an optimizer without the policy's step hook: eager predict re-prepares)
         out: dict[str, th.Tensor | float] = {k: v.detach() for k, v in losses.items()}
         out.update(learning_rate=lr, grad_norm=grad_norm.detach())
         return out
@@ -698,9 +701,16 @@ class DRDT3(BaseAlgorithm):
         params = (load_path_or_dict if isinstance(load_path_or_dict, dict)
                   else load_from_zip_file(load_path_or_dict, device=device, load_data=False)[1])
         table = (params.get("policy") or {}).get("dt3.embed_timestep.weight")
-        if table is not None and self._timestep_table_is_a_guess() and table.shape[0] != self.policy.max_timestep:
-            self._rebuild_policy(table.shape[0])
-        super().set_parameters(params, exact_match=exact_match, device=device)
+        if table is None or not self._timestep_table_is_a_guess() or table.shape[0] == self.policy.max_timestep:
+            super().set_parameters(params, exact_match=exact_match, device=device)
+            return
+        old_policy, old_size = self.policy, self.policy_kwargs["max_timestep"]
+        self._rebuild_policy(table.shape[0])
+        try:
+            super().set_parameters(params, exact_match=exact_match, device=device)
+        except Exception:
+            self.policy, self.policy_kwargs["max_timestep"] = old_policy, old_size  # (the model as it was)
+            raise
 
     def _excluded_save_params(self) -> list[str]:
         # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)

@@ -13,6 +13,8 @@ These statistics are buffers of the policy, so a saved model predicts without it
 from __future__ import annotations
 
 import contextlib
+import os
+import sys
 import threading
 import warnings
 from collections.abc import Mapping
@@ -111,7 +113,8 @@ class SeqPolicy(BasePolicy):
         self.act_dim = int(np.prod(action_space.shape))
         self.context_len = context_len
         self.max_timestep = max_timestep
-        self._warned_stateless = False  # (predict warns once when called without its state mid-episode)
+        # predict warns once when called twice in a row without its state mid-episode (a loop that drops it)
+        self._stateless_calls, self._warned_stateless = 0, False
         self.embed_dim = embed_dim
         self.n_layers = n_layers
         self.n_heads = n_heads
@@ -184,6 +187,14 @@ class SeqPolicy(BasePolicy):
     def _weights_stepped(self, optimizer: th.optim.Optimizer, args: Any, kwargs: Any) -> None:
         """The optimizer's step post-hook: the next eager ``predict`` prepares its weights again."""
         forget_fast_actor(self)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # An optimizer unpickled or deep-copied with the policy comes back without its hooks (torch keeps
+        # only defaults, state and param groups): register the step hook again.
+        super().__setstate__(state)
+        optimizer = self.__dict__.get("optimizer")
+        if isinstance(optimizer, th.optim.Optimizer):
+            optimizer.register_step_post_hook(self._weights_stepped)
 
     @classmethod
     def load(cls, path: str | Any, device: th.device | str = "auto") -> SeqPolicy:  # type: ignore[override]
@@ -411,17 +422,21 @@ class SeqPolicy(BasePolicy):
         _check_finite_observations(obs)
 
         if state is None:
-            if not self._warned_stateless and _mid_episode(rewards, episode_start, n_envs):
+            # (one such call is a loop that resets the state at an episode's end; two in a row drop it)
+            self._stateless_calls = getattr(self, "_stateless_calls", 0) + 1 if _mid_episode(
+                rewards, episode_start, n_envs) else 0
+            if self._stateless_calls >= 2 and not getattr(self, "_warned_stateless", False):
                 self._warned_stateless = True
                 warnings.warn(
-                    "predict() got state=None with the previous step's rewards (non-zero): every call without "
-                    "the returned state starts a new context, so the model acts without its history and its "
-                    "return-to-go. Pass the state back, as with RecurrentPPO: `action, state = "
-                    "model.predict(obs, state=state, episode_start=dones)` (None only at an episode's start).",
-                    stacklevel=2,
+                    "predict() got state=None twice in a row in the middle of an episode (non-zero previous "
+                    "rewards, no episode start): every call without the returned state starts a new context, "
+                    "so the model acts without its history and its return-to-go. Pass the state back, as with "
+                    "RecurrentPPO: `action, state = model.predict(obs, state=state, episode_start=dones)`.",
+                    stacklevel=_caller_stacklevel(),
                 )
             context = self.initial_context(n_envs)
         else:
+            self._stateless_calls = 0
             context = _checked_context(state, n_envs, self.context_len, self.obs_dim, self.act_dim)
         episode_start = _episode_start_flags(episode_start, n_envs)
         context = self.advance_context(context, obs, episode_start, rewards)
@@ -471,6 +486,7 @@ class SeqPolicy(BasePolicy):
         """``nn.Module.compile`` (``torch.compile`` of the acting path, see :meth:`forward`), with a dynamo
         cache of this policy's own (:func:`sb3_drdt3.compiling.compile_method`): many compiled policies in
         one process all stay compiled."""
+        self._compile_kwargs = dict(kwargs)  # (DRDT3 compiles a rebuilt policy the same way)
         self._compiled_call_impl = compile_method(self._call_impl, **kwargs)
 
     def forward(self, *args: Any, **kwargs: Any) -> th.Tensor:
@@ -596,6 +612,16 @@ def _check_finite_observations(obs: np.ndarray) -> None:
         "It would poison the env's K-step context and every later action of the episode, so it was "
         "not used. Fix the environment (or clip its observations in a wrapper) before predict."
     )
+
+
+def _caller_stacklevel() -> int:
+    """The ``stacklevel`` of a warning that names the first frame outside this package (the user's call
+    of ``model.predict`` or ``policy.predict``), counted from the function that calls this one."""
+    package = os.path.dirname(os.path.abspath(__file__))
+    frame, level = sys._getframe(2), 2  # (the warning's caller, then its caller)
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(package + os.sep):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _mid_episode(rewards: Any, episode_start: Any, n_envs: int) -> bool:

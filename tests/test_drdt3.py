@@ -402,10 +402,18 @@ def test_set_parameters_into_a_fresh_model_before_learn(episodes):
     fresh.learn(1)  # (its data now set up: no second rebuild drops the weights)
     assert fresh.policy.max_timestep == trained.policy.max_timestep
     compiled = make_model(episodes)
-    compiled.policy.compile()
+    compiled.policy.compile(dynamic=False)
     compiled.learn(1)  # rebuilds the policy at the dataset's episode length
     assert compiled.policy.max_timestep == EP_LEN
     assert getattr(compiled.policy, "_compiled_call_impl", None) is not None
+    assert compiled.policy._compile_kwargs == {"dynamic": False}
+    # Weights that do not fit (another width) leave the fresh model as it was.
+    other, fresh = make_model(episodes, policy_kwargs=dict(embed_dim=16)), make_model(episodes)
+    other.learn(1)
+    before = fresh.policy
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        fresh.set_parameters(other.get_parameters())
+    assert fresh.policy is before and fresh.policy.max_timestep == fresh.policy_kwargs["max_timestep"] == 1000
 
 
 @pytest.mark.parametrize("cls", [DRDT3, DT3, DT])

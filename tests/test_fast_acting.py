@@ -151,14 +151,20 @@ def test_prepared_weights_follow_updates():
     np.testing.assert_allclose(after, module_act(policy, context, True, seed=0), rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("fused", [True, False, "deep copy"])
 def test_prepared_weights_follow_the_policys_own_optimizer(fused):
     """Steps of the policy's own optimizer between two acting calls are picked up, the default fused
     AdamW included (its CPU step updates the parameters in place without moving their version counters,
-    so the actor's own check cannot see it). Reference: the module path on the trained weights."""
+    so the actor's own check cannot see it), also in a deep copy of the policy (torch's optimizer comes
+    back from a copy without its hooks). Reference: the module path on the trained weights."""
     policy = make_policy()
-    policy.optimizer = th.optim.AdamW(policy.parameters(), lr=1e-2, fused=fused)
-    policy.optimizer.register_step_post_hook(policy._weights_stepped)
+    if fused == "deep copy":
+        policy = copy.deepcopy(policy)  # (the default optimizer: fused)
+    else:
+        policy.optimizer = th.optim.AdamW(policy.parameters(), lr=1e-2, fused=fused)
+        policy.optimizer.register_step_post_hook(policy._weights_stepped)
+    for group in policy.optimizer.param_groups:
+        group["lr"] = 1e-2
     context = random_context(policy, 3)
     with th.inference_mode():
         before = fast_actor(policy)(context, True).double()

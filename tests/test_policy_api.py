@@ -111,15 +111,20 @@ def test_predict_without_the_state_mid_episode_warns_once() -> None:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             _, state = policy.predict(obs, None, None, rewards=np.zeros(2))  # after reset: zero rewards
-            for _ in range(3):
+            for t in range(4):
                 if loop == "state passed back":
                     _, state = policy.predict(obs, state, np.zeros(2, bool), rewards=np.ones(2))
+                elif loop == "state reset at an episode's end":  # (the reset step's tag: the last reward)
+                    _, state = policy.predict(obs, None if t == 1 else state, rewards=np.ones(2))
                 elif loop == "no state":
                     policy.predict(obs, rewards=np.ones(2))
                 else:  # every step asked to start an episode (its rewards are ignored)
                     policy.predict(obs, None, np.ones(2, bool), rewards=np.ones(2))
-        return sum("state=None" in str(w.message) for w in caught)
+        found = [w for w in caught if "state=None" in str(w.message)]
+        assert all(w.filename == __file__ for w in found)  # (it names the caller's line)
+        return len(found)
 
     assert warnings_of("state passed back") == 0
+    assert warnings_of("state reset at an episode's end") == 0
     assert warnings_of("every step a start") == 0
     assert warnings_of("no state") == 1
