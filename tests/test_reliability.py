@@ -258,6 +258,7 @@ def run_fuzz(model: DRDT3, foreign: SeqContext, n_probes: int, seed: int) -> dic
     return counts
 
 
+@pytest.mark.filterwarnings("ignore:predict\\(\\) got state=None")  # (the fuzz drops the state on purpose)
 def test_fuzz_predict_gives_finite_in_bound_actions_or_clear_errors(model, capsys):
     foreign = start(tiny_model(context_len=2), n_envs=2)[1]
     counts = run_fuzz(model, foreign, N_FUZZ, FUZZ_SEED)
