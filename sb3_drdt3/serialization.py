@@ -263,7 +263,8 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
             "types DRDT3 saves (gymnasium spaces, SB3 schedules, numpy arrays and generators, "
             "SeqPolicy classes), and unpickling it could run arbitrary code. If you trust the file's "
             f"origin, load it with `DRDT3.load(path, trusted=True)`; or {replace} (a schedule function "
-            "saved as learning_rate: custom_objects={'learning_rate': 1e-4}). A SeqPolicy subclass of your own is allowed once its module is imported."
+            "saved as learning_rate: custom_objects={'learning_rate': 1e-4}). A SeqPolicy subclass of your "
+            "own is allowed once its module is imported."
         )
 
 
