@@ -172,8 +172,12 @@ def test_collect_errors(minari_tmp):
 
 
 # ---------------------------------------------------------------------------- replay buffers
-def fill_replay_buffer(buffer_size: int, n_add: int, seed: int = 0):
-    """Fill an SB3 ReplayBuffer by hand; return it with the transitions in insertion order."""
+def fill_replay_buffer(buffer_size: int, n_add: int, seed: int = 0, scaled: bool = True):
+    """Fill an SB3 ReplayBuffer by hand; return it with the transitions in insertion order.
+
+    ``scaled``: store actions as SB3's off-policy algorithms do, scaled to [-1, 1] (the log holds the env's
+    actions, 2x the stored ones on Pendulum's [-2, 2]); else store the env's actions themselves.
+    """
     env = gym.make("Pendulum-v1")
     rb = ReplayBuffer(buffer_size, env.observation_space, env.action_space, device="cpu", n_envs=1)
     gen = np.random.default_rng(seed)
@@ -184,7 +188,8 @@ def fill_replay_buffer(buffer_size: int, n_add: int, seed: int = 0):
         reward = gen.normal(size=1).astype(np.float32)
         end = gen.random() < 0.15
         timeout = end and gen.random() < 0.5
-        rb.add(obs, next_obs, action, reward, np.array([end]), [{"TimeLimit.truncated": timeout}])
+        stored = action / np.float32(2.0) if scaled else action
+        rb.add(obs, next_obs, stored, reward, np.array([end]), [{"TimeLimit.truncated": timeout}])
         for key, value in zip(log, (obs[0], next_obs[0], action[0], reward[0], end and not timeout, timeout)):
             log[key].append(value)
     return rb, {k: np.array(v) for k, v in log.items()}
@@ -212,7 +217,7 @@ def assert_dataset_has(dataset: minari.MinariDataset, episodes: list[dict]) -> N
     assert len(ours) == len(episodes)
     for a, b in zip(ours, episodes):
         np.testing.assert_array_equal(a.observations, b["observations"])
-        np.testing.assert_array_equal(a.actions, b["actions"])
+        np.testing.assert_allclose(a.actions, b["actions"], rtol=0, atol=1e-6)  # (scaled buffers: unscaling rounds)
         np.testing.assert_allclose(a.rewards, b["rewards"])
         assert bool(a.terminations[-1]) == b["terminated"]
         assert bool(a.truncations[-1]) == (not b["terminated"])
@@ -233,6 +238,54 @@ def test_replay_buffer_to_minari_sb3(minari_tmp, tmp_path):
     save_to_pkl(tmp_path / "rb.pkl", rb)
     dataset = replay_buffer_to_minari(tmp_path / "rb.pkl", "test/replay-full-v0", gym.make("Pendulum-v1"))
     assert_dataset_has(dataset, expected_episodes(kept))
+
+
+class ActionLog(gym.Wrapper):
+    """Records the actions the env is stepped with (what a dataset must store)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.actions: list[np.ndarray] = []
+
+    def step(self, action):
+        self.actions.append(np.array(action, dtype=np.float32))
+        return self.env.step(action)
+
+
+def test_replay_buffer_of_an_sb3_run_stores_the_env_actions(minari_tmp):
+    """SAC stores scale_action(a) in [-1, 1]; the dataset must hold the actions the env received (Pendulum: [-2, 2])."""
+    from stable_baselines3 import SAC
+
+    env = ActionLog(gym.make("Pendulum-v1"))
+    model = SAC("MlpPolicy", env, learning_starts=10_000, buffer_size=1000, seed=0)  # warm-up: random actions only
+    model.learn(300)
+    dataset = replay_buffer_to_minari(model.replay_buffer, "test/sac-replay-v0", "Pendulum-v1")
+    stored = np.concatenate([ep.actions for ep in dataset.iterate_episodes()])
+    executed = np.stack(env.actions)
+    assert stored.shape == executed.shape == (300, 1)
+    np.testing.assert_allclose(stored, executed, rtol=0, atol=1e-6)
+    assert np.abs(executed).max() > 1.5  # (the check has teeth: the stored buffer actions are half of these)
+
+    # A hand-filled buffer of the env's own actions: an error names the fix, and actions_scaled=False keeps them.
+    rb, log = fill_replay_buffer(buffer_size=200, n_add=150, seed=2, scaled=False)
+    with pytest.raises(DatasetError, match=r"outside \[-1, 1\].*actions_scaled=False"):
+        replay_buffer_to_minari(rb, "test/raw-v0", "Pendulum-v1")
+    dataset = replay_buffer_to_minari(rb, "test/raw-v0", "Pendulum-v1", actions_scaled=False)
+    assert_dataset_has(dataset, expected_episodes(log))
+
+
+def test_replay_buffer_in_unit_bounds_is_kept_bit_for_bit(minari_tmp):
+    """Where the env's bounds are [-1, 1] the unscaling is the identity: the stored values pass unchanged."""
+    env = gym.make("MountainCarContinuous-v0")
+    rb = ReplayBuffer(100, env.observation_space, env.action_space, device="cpu", n_envs=1)
+    gen = np.random.default_rng(3)
+    actions = gen.uniform(-1, 1, size=(60, 1, 1)).astype(np.float32)
+    actions[:5] = np.float32(1e-9)  # (-1 + (a + 1) would round these to 0)
+    for t, action in enumerate(actions):
+        obs = gen.normal(size=(1, 2)).astype(np.float32)
+        rb.add(obs, obs, action, np.zeros(1, np.float32), np.array([t == 59]), [{"TimeLimit.truncated": False}])
+    dataset = replay_buffer_to_minari(rb, "test/unit-v0", "MountainCarContinuous-v0")
+    np.testing.assert_array_equal(next(dataset.iterate_episodes()).actions, actions[:, 0])
 
 
 def test_replay_npz_and_errors(minari_tmp, tmp_path, make_d4rl_arrays):

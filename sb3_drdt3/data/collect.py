@@ -41,7 +41,7 @@ from sb3_drdt3.data._minari import (
     split_flat_episodes,
     write_dataset,
 )
-from sb3_drdt3.data.checks import check_action_space, check_step_arrays, same_structure
+from sb3_drdt3.data.checks import actions_outside, check_action_space, check_step_arrays, same_structure
 from sb3_drdt3.data.d4rl import D4RL_REQUIRED_KEYS
 from sb3_drdt3.data.errors import DatasetError
 from sb3_drdt3.data.spaces import flatten_space
@@ -212,14 +212,18 @@ def collect_dataset(
 
 # ---------------------------------------------------------------------------- replay buffers
 def _load_replay_source(replay_buffer: Any) -> dict[str, Any]:
-    """Flat, insertion-ordered arrays from an SB3 replay buffer (object/pickle) or D4RL-style npz/dict."""
+    """Flat, insertion-ordered arrays from an SB3 replay buffer (object/pickle) or D4RL-style npz/dict.
+
+    The result's ``"sb3"`` says whether the source was an SB3 buffer (whose actions SB3's off-policy
+    algorithms store scaled to [-1, 1]).
+    """
     if isinstance(replay_buffer, (str, os.PathLike)):
         path = pathlib.Path(replay_buffer)
         if path.suffix.lower() == ".npz":
             if not path.exists():
                 raise DatasetError(f"Replay buffer file {str(path)!r} does not exist. Check the path.")
             with np.load(path, allow_pickle=False) as data:
-                return _from_d4rl_dict({k: data[k] for k in data.files}, str(path))
+                return {**_from_d4rl_dict({k: data[k] for k in data.files}, str(path)), "sb3": False}
         if not path.exists() and not pathlib.Path(f"{path}.pkl").exists():
             raise DatasetError(
                 f"Replay buffer file {str(path)!r} (nor {str(path)}.pkl) does not exist. Check the path "
@@ -229,11 +233,11 @@ def _load_replay_source(replay_buffer: Any) -> dict[str, Any]:
 
         replay_buffer = load_from_pkl(path)
     if isinstance(replay_buffer, Mapping):
-        return _from_d4rl_dict(replay_buffer, None)
+        return {**_from_d4rl_dict(replay_buffer, None), "sb3": False}
     from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
     if isinstance(replay_buffer, (ReplayBuffer, DictReplayBuffer)):
-        return _from_sb3_buffer(replay_buffer)
+        return {**_from_sb3_buffer(replay_buffer), "sb3": True}
     raise DatasetError(
         f"replay_buffer must be an SB3 ReplayBuffer/DictReplayBuffer, the path of one saved with "
         f"model.save_replay_buffer, a D4RL-style .npz path or a dict of arrays; got {type(replay_buffer).__name__}."
@@ -306,6 +310,28 @@ def _from_sb3_buffer(buffer: Any) -> dict[str, Any]:
     }
 
 
+def _unscale_actions(actions: np.ndarray, action_space: spaces.Box, source: str) -> np.ndarray:
+    """Map actions stored scaled to [-1, 1] back to the env's bounds, as SB3's ``policy.unscale_action``.
+
+    SB3's off-policy algorithms (SAC, TD3, DDPG, TQC) store ``scale_action(action)`` in their replay buffer
+    and step the env with ``low + 0.5 (a + 1) (high - low)``. Bounds of exactly [-1, 1] are left as they are
+    (the map is the identity there; skipping it keeps the stored values bit for bit).
+    """
+    low, high = action_space.low, action_space.high
+    actions = np.asarray(actions)
+    outside = actions_outside(actions, -np.ones_like(low), np.ones_like(high))
+    if outside.any():
+        step = int(np.argwhere(outside.reshape(len(actions), -1).any(axis=1))[0, 0])
+        raise DatasetError(
+            f"{source} has actions outside [-1, 1] (first at step {step}: {actions[step]}), so they are not SB3's "
+            "scaled buffer actions (SAC/TD3/DDPG/TQC store scale_action(a) in [-1, 1]). If the buffer holds the env's "
+            "own actions (filled by hand), pass actions_scaled=False."
+        )
+    if np.all(low == -1) and np.all(high == 1):
+        return actions
+    return (low + 0.5 * (actions + 1.0) * (high - low)).astype(action_space.dtype)
+
+
 def _slice(obs: Any, start: int, stop: int) -> Any:
     if isinstance(obs, Mapping):
         return {k: np.asarray(v[start:stop]) for k, v in obs.items()}
@@ -329,6 +355,7 @@ def replay_buffer_to_minari(
     eval_env: EnvLike | None = None,
     overwrite: bool = False,
     algorithm_name: str | None = None,
+    actions_scaled: bool | None = None,
     **minari_kwargs: Any,
 ) -> minari.MinariDataset:
     """Split a replay buffer into whole episodes in insertion order and save them as a Minari dataset.
@@ -350,11 +377,17 @@ def replay_buffer_to_minari(
     :param eval_env: evaluation environment to store
     :param overwrite: replace an existing dataset with this id (once the new one is complete)
     :param algorithm_name: algorithm that filled the buffer
+    :param actions_scaled: whether the stored actions are scaled to [-1, 1], as SB3's off-policy algorithms
+        (SAC, TD3, DDPG, TQC) store them; they are then mapped back to the env's action bounds (the actions
+        the env received). None (default): True for an SB3 replay buffer (object or pickle), False for an
+        npz/dict. Pass False for an SB3 buffer filled by hand with the env's own actions.
     :param minari_kwargs: other ``minari.create_dataset_from_buffers`` metadata
     :return: the written dataset
     """
     check_ref_scores(ref_min_score, ref_max_score)
     check_new_dataset_id(dataset_id, overwrite)
+    if actions_scaled is not None and not isinstance(actions_scaled, (bool, np.bool_)):
+        raise DatasetError(f"actions_scaled must be True, False or None, got {actions_scaled!r}.")
     gym_env = _make_env(env)
     action_space = check_action_space(gym_env.action_space)
     observation_space = gym_env.observation_space
@@ -374,6 +407,8 @@ def replay_buffer_to_minari(
             f"Replay actions have shape {actions.shape[1:]} per step but the env's action space {action_space} "
             f"has {action_space.shape}. Pass the environment the buffer was recorded on."
         )
+    if data["sb3"] if actions_scaled is None else actions_scaled:
+        actions = _unscale_actions(actions, action_space, "The replay buffer")
     if next_obs is None:
         warnings.warn(
             "The replay data has no next observations: each episode's final observation is unknown and is "
