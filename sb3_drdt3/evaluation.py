@@ -78,7 +78,16 @@ def evaluate(
         raise ValueError("The model has no env: pass env= to evaluate().")
     ref_min, ref_max, source = reference_scores(model, venv)
     own_target = model.target_return
+    if target_returns is None and own_target is None:
+        raise ValueError(
+            "The model has no target return yet (it is set from the dataset by the paper's rule on the first learn "
+            "or setup_dataset): call model.setup_dataset(), set model.target_return, or pass target_returns=[...]."
+        )
     targets = [own_target] if target_returns is None else list(target_returns)
+    # The sweep sets the policy's target; afterwards the model is as it was: its target value, and whether the
+    # paper's rule (target_return=None) is still in force for a later setup_dataset.
+    saved_value = float(model.policy.target_return.item())
+    saved_flags = {k: model.__dict__[k] for k in ("_target_return_rule", "_target_return_applied") if k in model.__dict__}
     results = []
     try:
         for target in targets:
@@ -102,6 +111,6 @@ def evaluate(
                 )
             )
     finally:
-        if own_target is not None:
-            model.set_target_return(own_target)
+        model.policy.set_target_return(saved_value)
+        model.__dict__.update(saved_flags)
     return results[0] if target_returns is None else results

@@ -884,6 +884,16 @@ def test_evaluate_reports_raw_and_normalised_scores(episodes):
     own = model.target_return
     results = evaluate(model, ToyTargetEnv(), n_episodes=1, target_returns=[2.0, 8.0])
     assert [r.target_return for r in results] == [2.0, 8.0] and model.target_return == own
+    # ... and the paper's rule: a model built with target_return=None still re-derives it on new data.
+    assert model._target_return_rule
+    fewer = episodes[1::2]  # the random half: a lower best return
+    model.setup_dataset(fewer)
+    best = max(float(np.sum(ep["rewards"])) for ep in fewer)
+    assert model.target_return == pytest.approx(best * model.rtg_scale_factor, rel=1e-6) and model.target_return < own
+    set_by_hand = make_model(episodes, target_return=5.0)
+    evaluate(set_by_hand, ToyTargetEnv(), n_episodes=1, target_returns=[2.0])
+    set_by_hand.setup_dataset(fewer)
+    assert set_by_hand.target_return == 5.0 and not set_by_hand._target_return_rule
     # D4RL constants for the D4RL env families when the dataset had none.
     hopper = DRDT3("MlpSeqPolicy", gym.make("Hopper-v5"), policy_kwargs=TINY)
     from sb3_drdt3.evaluation import reference_scores
