@@ -200,6 +200,14 @@ def test_from_episodes_accepts_t_plus_one_observations(rng):
     with pytest.raises(DatasetError, match="before its last step"):
         TrajectoryBuffer.from_episodes(episodes)
     episodes[0]["terminations"] = np.zeros(3, bool)
+    # A truncation (or timeout) before the last step would merge two episodes: returns-to-go across the cut.
+    for key in ("truncations", "timeouts"):
+        episodes[0][key] = np.array([False, True, False])
+        with pytest.raises(DatasetError, match=f"Episode 0 has {key}=True at step 1, before its last step"):
+            TrajectoryBuffer.from_episodes(episodes)
+        episodes[0][key] = np.array([False, False, True])  # (at the last step: fine)
+        assert TrajectoryBuffer.from_episodes(episodes).n_episodes == 3
+        del episodes[0][key]
     episodes[2]["observations"] = rng.normal(size=(4, 3))
     with pytest.raises(DatasetError, match="Length mismatch in episode 2"):
         TrajectoryBuffer.from_episodes(episodes)
@@ -232,6 +240,26 @@ def test_non_finite_values(data, key, value):
         data[key][[17, 40], 1] = value
     with pytest.raises(DatasetError, match=rf"{key} contain 2 NaN/inf value\(s\).*first at step 17"):
         load_trajectories(data)
+
+
+@pytest.mark.parametrize("key", ["observations", "actions", "rewards"])
+def test_finite_float64_values_beyond_float32_range(data, key):
+    """1e39 is finite in float64 but inf in the float32 arrays the buffer keeps: an error, not NaN losses later."""
+    data = {k: np.asarray(v, dtype=np.float64).copy() if k == key else v for k, v in data.items()}
+    if key == "rewards":
+        data[key][23] = 1e39
+    else:
+        data[key][23, 0] = -1e39
+    with pytest.raises(DatasetError, match=rf"{key} have 1 value\(s\) beyond float32's range.*first at step 23"):
+        load_trajectories(data)
+    # Rewards each within range whose episode sum is not: the returns-to-go overflow.
+    if key == "rewards":
+        data["rewards"][23] = 0.0
+        ends = np.asarray(data["terminals"], bool) | np.asarray(data["timeouts"], bool)
+        t = int(np.flatnonzero(~ends)[0])  # steps t and t + 1 are in one episode
+        data["rewards"][[t, t + 1]] = 3e38
+        with pytest.raises(DatasetError, match="returns-to-go overflow float32"):
+            load_trajectories(data)
 
 
 def test_empty(data):

@@ -61,7 +61,11 @@ def _chunked_mean_std(x: np.ndarray, chunk: int = 1 << 16) -> tuple[np.ndarray, 
     return mean, np.sqrt(squares / n)
 
 
-def _check_finite(name: str, array: np.ndarray, episode_starts: np.ndarray) -> None:
+def _check_finite(name: str, array: np.ndarray, episode_starts: np.ndarray, raw: np.ndarray | None = None) -> None:
+    """Raise a DatasetError naming the first non-finite step of ``array`` (the float32 copy the buffer keeps).
+
+    ``raw``: the array as given, to tell values that were finite but beyond float32's range (~3.4e38) apart.
+    """
     finite = np.isfinite(array)
     if finite.all():
         return
@@ -69,10 +73,15 @@ def _check_finite(name: str, array: np.ndarray, episode_starts: np.ndarray) -> N
     first = int(np.flatnonzero(bad_rows)[0])
     episode = int(np.searchsorted(episode_starts, first, side="right") - 1)
     n_bad = int((~finite).sum())
+    where = f"the first at step {first} (episode {episode}, timestep {first - int(episode_starts[episode])})"
+    if raw is not None and np.isfinite(np.asarray(raw)[first]).all():
+        raise DatasetError(
+            f"{name} have {n_bad} value(s) beyond float32's range (|x| > 3.4e38), which the buffer stores as inf; "
+            f"{where}: {np.asarray(raw)[first]}. Rescale or clean the data before loading it."
+        )
     raise DatasetError(
-        f"{name} contain {n_bad} NaN/inf value(s) in {int(bad_rows.sum())} step(s); the first at step {first} "
-        f"(episode {episode}, timestep {first - int(episode_starts[episode])}). Clean the data (drop or repair "
-        "those steps/episodes) before loading it."
+        f"{name} contain {n_bad} NaN/inf value(s) in {int(bad_rows.sum())} step(s); {where}. Clean the data (drop "
+        "or repair those steps/episodes) before loading it."
     )
 
 
@@ -180,10 +189,13 @@ class TrajectoryBuffer:
 
         self.episode_lengths = episode_lengths.astype(np.int64)
         self.episode_starts = np.concatenate([[0], np.cumsum(self.episode_lengths)[:-1]]).astype(np.int64)
+        stored: dict[str, np.ndarray] = {}  # the float32 arrays the buffer keeps
         for name, array in (("observations", observations), ("actions", actions), ("rewards", rewards)):
             if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
                 raise DatasetError(f"{name} must be numeric, got dtype {array.dtype}.")
-            _check_finite(name, array, self.episode_starts)
+            with np.errstate(over="ignore"):
+                stored[name] = np.ascontiguousarray(array, dtype=np.float32)
+            _check_finite(name, stored[name], self.episode_starts, raw=array)
 
         # Spaces
         self._observation_space_inferred = observation_space is None
@@ -213,9 +225,7 @@ class TrajectoryBuffer:
         self.action_space = action_space
         self.flat_observation_space = flatten_space(observation_space)
 
-        self.observations = np.ascontiguousarray(observations, dtype=np.float32)
-        self.actions = np.ascontiguousarray(actions, dtype=np.float32)
-        self.rewards = np.ascontiguousarray(rewards, dtype=np.float32)
+        self.observations, self.actions, self.rewards = stored["observations"], stored["actions"], stored["rewards"]
         self.terminations = terminations.astype(bool)
 
         self.action_low = np.asarray(action_space.low, dtype=np.float32).reshape(-1)
@@ -236,7 +246,14 @@ class TrajectoryBuffer:
         rewards64 = self.rewards.astype(np.float64)
         cumulative = np.concatenate([[0.0], np.cumsum(rewards64)])
         self._step_episode_end = np.repeat(episode_ends, self.episode_lengths)  # (N,) exclusive end
-        self.returns_to_go = (cumulative[self._step_episode_end] - cumulative[:-1]).astype(np.float32)
+        with np.errstate(over="ignore"):
+            self.returns_to_go = (cumulative[self._step_episode_end] - cumulative[:-1]).astype(np.float32)
+        if not np.isfinite(self.returns_to_go).all():
+            first = int(np.flatnonzero(~np.isfinite(self.returns_to_go))[0])
+            raise DatasetError(
+                f"The returns-to-go overflow float32 (the first at step {first}: the rewards of its episode sum "
+                "beyond 3.4e38). Rescale the rewards before loading the data."
+            )
         self.timesteps = np.arange(n_steps, dtype=np.int64) - np.repeat(
             self.episode_starts, self.episode_lengths
         )
@@ -370,10 +387,18 @@ class TrajectoryBuffer:
                     )
                 terminated = bool(flags[-1])
             for trunc_key in ("truncations", "timeouts"):
-                if trunc_key in episode and np.asarray(episode[trunc_key]).shape != (length,):
+                if trunc_key not in episode:
+                    continue
+                flags = np.asarray(episode[trunc_key])
+                if flags.shape != (length,):
                     raise DatasetError(
-                        f"Length mismatch in episode {i}: {trunc_key} has shape "
-                        f"{np.asarray(episode[trunc_key]).shape}, expected ({length},)."
+                        f"Length mismatch in episode {i}: {trunc_key} has shape {flags.shape}, expected ({length},)."
+                    )
+                if flags[:-1].astype(bool).any():
+                    # (else two episodes would be merged: returns-to-go and timesteps would run across the cut)
+                    raise DatasetError(
+                        f"Episode {i} has {trunc_key}=True at step {int(np.flatnonzero(flags[:-1])[0])}, before its "
+                        f"last step ({length - 1}). Split it into separate episodes at every truncation."
                     )
             obs_parts.append(obs[:length])
             act_parts.append(actions.reshape(length, -1))
