@@ -359,3 +359,32 @@ def test_eval_env_spec_stored(minari_tmp):
     assert buffer.eval_env_spec.max_episode_steps == 50
     assert buffer.make_env().spec.max_episode_steps == 50
     assert buffer.make_env(eval_env=False).spec.max_episode_steps == 200
+
+
+def test_collect_with_a_sequence_model_carries_its_context(minari_tmp):
+    """A stateful policy (here DT, which acts on its episode so far) records what it does in an SB3 rollout loop.
+
+    Reference: the recurrent-policy loop of SB3's evaluate_policy on the model's wrapped VecEnv (state and
+    episode_start passed back, rewards fed back by the wrapper), with the same reset seed.
+    """
+    from sb3_drdt3 import DT
+
+    collect_dataset("Pendulum-v1", None, "test/pend/random-v0", 150, seed=0)
+    model = DT("MlpSeqPolicy", gym.make("Pendulum-v1"), dataset="test/pend/random-v0", batch_size=16, context_len=4,
+               seed=0, policy_kwargs=dict(embed_dim=16, n_heads=1, dropout=0.0))
+    model.learn(3)
+    dataset = collect_dataset("Pendulum-v1", model, "test/pend/dt-v0", 40, seed=7, deterministic=True)
+    recorded = next(dataset.iterate_episodes()).actions
+
+    venv = model.wrap_env(gym.make("Pendulum-v1"))
+    venv.seed(7)
+    obs, state, episode_start, expected = venv.reset(), None, np.ones(1, bool), []
+    for _ in range(40):
+        action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
+        obs, _, done, _ = venv.step(action)
+        episode_start = done
+        expected.append(action[0])
+    np.testing.assert_allclose(recorded, np.array(expected), rtol=0, atol=1e-5)
+    # (the check has teeth: acting as if every step began an episode gives other actions)
+    first_step_only = [model.predict(o[None], deterministic=True)[0][0] for o in next(dataset.iterate_episodes()).observations[:40]]
+    assert np.abs(np.array(first_step_only) - recorded).max() > 1e-3

@@ -16,6 +16,7 @@ the dataset metadata as given; Minari is never asked to estimate them (it would 
 
 from __future__ import annotations
 
+import inspect
 import os
 import pathlib
 import time
@@ -68,6 +69,39 @@ def _stack_obs(observations: list[Any]) -> Any:
     return np.stack([np.asarray(obs) for obs in observations])
 
 
+class _ModelActor:
+    """Acts with ``model.predict`` through whole episodes, as SB3's ``evaluate_policy`` does.
+
+    The state ``predict`` returns is passed back with ``episode_start`` (a recurrent policy such as
+    sb3-contrib's RecurrentPPO, or a DRDT3/DT3/DT model, acts on its episode so far), and models whose
+    ``predict`` takes ``rewards`` (this package's) get the previous step's reward.
+    """
+
+    def __init__(self, model: Any, deterministic: bool) -> None:
+        self.model, self.deterministic = model, deterministic
+        try:
+            self.takes_rewards = "rewards" in inspect.signature(model.predict).parameters
+        except (TypeError, ValueError):  # (a predict without a signature: the plain SB3 call)
+            self.takes_rewards = False
+        self.new_episode()
+
+    def new_episode(self) -> None:
+        self.state: Any = None
+        self.episode_start = np.ones(1, dtype=bool)
+        self.reward = 0.0
+
+    def observe(self, reward: float) -> None:
+        self.reward = float(reward)
+
+    def __call__(self, obs: Any) -> Any:
+        kwargs = {"rewards": np.array([self.reward])} if self.takes_rewards else {}
+        action, self.state = self.model.predict(
+            obs, state=self.state, episode_start=self.episode_start, deterministic=self.deterministic, **kwargs
+        )
+        self.episode_start = np.zeros(1, dtype=bool)
+        return action
+
+
 def _make_actor(
     policy: Any, action_space: spaces.Box, deterministic: bool, seed: int
 ) -> Callable[[Any], Any]:
@@ -75,7 +109,7 @@ def _make_actor(
         action_space.seed(seed)
         return lambda _obs: action_space.sample()
     if hasattr(policy, "predict"):
-        return lambda obs: policy.predict(obs, deterministic=deterministic)[0]
+        return _ModelActor(policy, deterministic)
     if callable(policy):
         return policy
     raise DatasetError(
@@ -108,8 +142,10 @@ def collect_dataset(
     The env spec is stored, so ``minari.load_dataset(dataset_id).recover_environment()`` works.
 
     :param env: gymnasium Env, env id or EnvSpec (Box or Dict observations, Box actions)
-    :param policy: SB3 model (``.predict(obs, deterministic=...)``), callable ``obs -> action``, or None for
-        uniform random actions (``env.action_space.sample()``, seeded with ``seed``)
+    :param policy: SB3 model (``.predict(obs, state, episode_start, deterministic)``: its state is carried
+        through each episode, so recurrent policies and DRDT3/DT3/DT models act as in ``evaluate_policy``),
+        callable ``obs -> action``, or None for uniform random actions (``env.action_space.sample()``, seeded
+        with ``seed``)
     :param dataset_id: new Minari id, e.g. ``"d4rl-local/hopper/medium-v0"``
     :param n_steps: number of environment steps to record
     :param seed: seed of the first episode reset (and of the random policy)
@@ -177,6 +213,8 @@ def collect_dataset(
             )
         action = action.astype(action_space.dtype)
         obs, reward, terminated, truncated, _ = gym_env.step(action)
+        if isinstance(actor, _ModelActor):
+            actor.observe(reward)
         ep_obs.append(obs)
         ep_act.append(action)
         ep_rew.append(float(reward))
@@ -187,6 +225,8 @@ def collect_dataset(
             if step + 1 < n_steps:
                 episode_seed += 1
                 obs, _ = gym_env.reset(seed=episode_seed)
+                if isinstance(actor, _ModelActor):
+                    actor.new_episode()
                 ep_obs, ep_act, ep_rew, ep_term, ep_trunc = [obs], [], [], [], []
             else:
                 ep_act = []
