@@ -80,9 +80,12 @@ class _ModelActor:
     def __init__(self, model: Any, deterministic: bool) -> None:
         self.model, self.deterministic = model, deterministic
         try:
-            self.takes_rewards = "rewards" in inspect.signature(model.predict).parameters
-        except (TypeError, ValueError):  # (a predict without a signature: the plain SB3 call)
-            self.takes_rewards = False
+            params = inspect.signature(model.predict).parameters
+        except (TypeError, ValueError):  # (a predict without a signature: SB3's call)
+            params = {"state": None, "episode_start": None}
+        # (SB3 models take state and episode_start; a duck-typed predict(obs, deterministic) is called as it is)
+        self.takes_state = "state" in params and "episode_start" in params
+        self.takes_rewards = "rewards" in params
         self.new_episode()
 
     def new_episode(self) -> None:
@@ -94,10 +97,12 @@ class _ModelActor:
         self.reward = float(reward)
 
     def __call__(self, obs: Any) -> Any:
-        kwargs = {"rewards": np.array([self.reward])} if self.takes_rewards else {}
-        action, self.state = self.model.predict(
-            obs, state=self.state, episode_start=self.episode_start, deterministic=self.deterministic, **kwargs
-        )
+        kwargs: dict[str, Any] = {"rewards": np.array([self.reward])} if self.takes_rewards else {}
+        if self.takes_state:
+            kwargs.update(state=self.state, episode_start=self.episode_start)
+        action, state = self.model.predict(obs, deterministic=self.deterministic, **kwargs)
+        if self.takes_state:
+            self.state = state
         self.episode_start = np.zeros(1, dtype=bool)
         return action
 
