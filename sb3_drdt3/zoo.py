@@ -67,7 +67,7 @@ import optuna
 from gymnasium.envs.registration import EnvSpec
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_drdt3.data import TrajectoryBuffer
+from sb3_drdt3.data import DatasetError, TrajectoryBuffer
 from sb3_drdt3.data._minari import dataset_exists, env_specs, load_minari
 from sb3_drdt3.drdt3 import DRDT3, DT, DT3
 from sb3_drdt3.serialization import load_zoo_yaml, safe_yaml
@@ -574,6 +574,17 @@ class OfflineExperimentManager(ExperimentManager):
             return sampled
 
         return sample
+
+    def objective(self, trial: optuna.Trial) -> float:
+        try:
+            return super().objective(trial)
+        except optuna.exceptions.TrialPruned as pruned:
+            # rl-zoo prunes a trial on any ValueError from learn (meant for NaN losses of bad hyperparameters);
+            # a dataset that cannot be loaded or does not fit the env would fail every trial alike: stop the
+            # study with its message instead of pruning them all.
+            if isinstance(pruned.__cause__, DatasetError):
+                raise pruned.__cause__ from None
+            raise
 
     def hyperparameters_optimization(self) -> None:
         if not self.offline:

@@ -37,7 +37,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from sb3_drdt3 import DRDT3, DT, DT3, VecRewardFeedback, zoo
-from sb3_drdt3.data import collect_dataset, load_trajectories
+from sb3_drdt3.data import DatasetError, collect_dataset, load_trajectories
 from sb3_drdt3.policies import SeqPolicy
 
 th.set_num_threads(1)
@@ -474,6 +474,24 @@ def test_optimize_the_presets_without_a_refiner(
         trial.params["rtg_scale_factor"],
     )
     assert model.learning_rate == pytest.approx(trial.params["learning_rate"])
+
+
+def test_optimize_stops_on_a_dataset_error_instead_of_pruning_every_trial(
+    pendulum_dataset: str, tmp_path: Path
+) -> None:
+    """rl-zoo turns a ValueError from learn into a pruned trial; a dataset that cannot load is not a bad trial."""
+    entry = pendulum_entry(n_timesteps=30, search_space={"batch_size": [16, 32]})
+    entry["dataset"] = "test/pendulum/missing-v0"
+    config = write_yaml(tmp_path / "missing.yml", "Pendulum-v1", entry)
+    journal = tmp_path / "study.log"
+    storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(journal)))
+    optuna.create_study(storage=storage, study_name="missing", direction="maximize")
+    with pytest.raises(DatasetError, match="missing-v0"):
+        run_train(["--algo", "drdt3", "--env", "Pendulum-v1", "-conf", str(config), "-optimize",
+                   "--storage", str(journal), "--study-name", "missing", "--n-trials", "3", "--n-evaluations", "1",
+                   "--eval-episodes", "1", "--no-optim-plots", "-f", str(tmp_path / "logs")])
+    states = [t.state for t in optuna.load_study(storage=storage, study_name="missing").trials]
+    assert states == [optuna.trial.TrialState.FAIL]  # one trial, failed; not three pruned
 
 
 @pytest.fixture(scope="module")
