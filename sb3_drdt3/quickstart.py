@@ -5,7 +5,8 @@ Gymnasium's MuJoCo ``InvertedPendulum-v5`` from a linear balancing controller wh
 Gaussian noise of a per-episode level (0.5, 1.0, 1.5) or are uniformly random; most noisy episodes
 fall early. It trains DRDT3 and DT on it, evaluates both and prints a table. With ``--dataset``
 (any Minari id) and ``--env`` it does the same on that data, downloading it through Minari when it
-is not in the local store.
+is not in the local store, with the library's model sizes and learning rate (the built-in data uses a
+smaller model and a decaying rate tuned to it), bf16 and a warm-up of a tenth of ``--steps``.
 """
 
 from __future__ import annotations
@@ -96,6 +97,11 @@ def build_quickstart_dataset(
     return dataset
 
 
+def quickstart_warmup(steps: int) -> int:
+    """Learning-rate warm-up of a ``--dataset`` run: a tenth of its steps, at least 1, at most the library's 10,000."""
+    return max(1, min(10_000, steps // 10))
+
+
 def _ensure_minari_dataset(dataset_id: str) -> None:
     import minari
 
@@ -152,7 +158,10 @@ def run_quickstart(
         policy_kwargs = dict(embed_dim=64)
     else:
         _ensure_minari_dataset(dataset)
-        kwargs, policy_kwargs = dict(batch_size=256), {}
+        # The library's defaults (the paper's sizes and learning rate) on the fast path, with the warm-up
+        # scaled to the run: the default 10,000 warm-up steps would outlast a quickstart's --steps.
+        kwargs = dict(batch_size=256, warmup_steps=quickstart_warmup(steps), precision="bf16")
+        policy_kwargs = {}
     buffer = load_trajectories(dataset, seed=seed)
     print(buffer)
     env_factory = (lambda: __import__("gymnasium").make(env_id)) if env_id else (lambda: buffer.make_env())

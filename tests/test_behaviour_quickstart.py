@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_drdt3 import quickstart
+from sb3_drdt3 import DT, quickstart
 from sb3_drdt3.data import TrajectoryBuffer, collect_dataset
 
 ROWS = {
@@ -88,3 +88,7 @@ def test_a_run_writes_its_record(minari_tmp, tmp_path):
     for name, row in rows.items():
         assert saved["results"][name]["return"] == pytest.approx(row["return"])
     assert saved["wall_s"] > 0 and saved["settings"]["steps"] == 2
+    # The warm-up fits the run (the library's 10,000 steps would keep the rate at steps / 10,000 of its value).
+    model = DT.load(out / "dt_model.zip")
+    assert model.warmup_steps == saved["settings"]["warmup_steps"] == 1
+    assert quickstart.quickstart_warmup(1000) == 100 and quickstart.quickstart_warmup(10**6) == 10_000
