@@ -87,7 +87,8 @@ def evaluate(
     # The sweep sets the policy's target; afterwards the model is as it was: its target value, and whether the
     # paper's rule (target_return=None) is still in force for a later setup_dataset.
     saved_value = float(model.policy.target_return.item())
-    saved_flags = {k: model.__dict__[k] for k in ("_target_return_rule", "_target_return_applied") if k in model.__dict__}
+    flag_names = ("_target_return_rule", "_target_return_applied")
+    saved_flags = {k: model.__dict__[k] for k in flag_names if k in model.__dict__}  # (older zips lack some)
     results = []
     try:
         for target in targets:
@@ -112,5 +113,9 @@ def evaluate(
             )
     finally:
         model.policy.set_target_return(saved_value)
-        model.__dict__.update(saved_flags)
+        for name in flag_names:
+            if name in saved_flags:
+                model.__dict__[name] = saved_flags[name]
+            else:
+                model.__dict__.pop(name, None)
     return results[0] if target_returns is None else results

@@ -252,6 +252,11 @@ def test_finite_float64_values_beyond_float32_range(data, key):
         data[key][23, 0] = -1e39
     with pytest.raises(DatasetError, match=rf"{key} have 1 value\(s\) beyond float32's range.*first at step 23"):
         load_trajectories(data)
+    # One such value beside NaNs elsewhere: the message counts the value beyond range, not the NaNs.
+    data[key][5 if key == "rewards" else (5, 1)] = np.nan
+    with pytest.raises(DatasetError, match=rf"{key} have 1 value\(s\) beyond float32's range.*first at step 23"):
+        load_trajectories(data)
+    data[key][5 if key == "rewards" else (5, 1)] = 0.0
     # Rewards each within range whose episode sum is not: the returns-to-go overflow.
     if key == "rewards":
         data["rewards"][23] = 0.0
@@ -260,6 +265,23 @@ def test_finite_float64_values_beyond_float32_range(data, key):
         data["rewards"][[t, t + 1]] = 3e38
         with pytest.raises(DatasetError, match="returns-to-go overflow float32"):
             load_trajectories(data)
+
+
+def test_observations_beyond_float32_range_in_episodes_and_dicts(rng):
+    """The episode-list and Dict-observation paths flatten to float32 first: they check the range before."""
+    episodes = [
+        dict(observations=rng.normal(size=(5, 3)), actions=rng.uniform(-1, 1, (4, 1)), rewards=np.ones(4))
+        for _ in range(3)
+    ]
+    episodes[2]["observations"][3, 1] = 2e39
+    with pytest.raises(DatasetError, match=r"observations of episode 2 have 1 value\(s\) beyond float32's range.*step 3"):
+        TrajectoryBuffer.from_episodes(episodes)
+    flat = dict(observations={"a": rng.normal(size=(6, 2)), "b": rng.normal(size=(6, 1))},
+                actions=rng.uniform(-1, 1, (6, 1)), rewards=np.ones(6), terminals=np.eye(6, dtype=bool)[-1],
+                timeouts=np.zeros(6, bool))
+    flat["observations"]["b"][4, 0] = -1e39
+    with pytest.raises(DatasetError, match=r"observations\['b'\] have 1 value\(s\) beyond float32's range.*step 4"):
+        load_trajectories(flat)
 
 
 def test_empty(data):

@@ -212,12 +212,13 @@ def expected_episodes(log: dict) -> list[dict]:
     return episodes
 
 
-def assert_dataset_has(dataset: minari.MinariDataset, episodes: list[dict]) -> None:
+def assert_dataset_has(dataset: minari.MinariDataset, episodes: list[dict], scaled: bool = False) -> None:
+    """``scaled``: the source stored scaled actions; unscaling them rounds (float32), so compare to 1e-6."""
     ours = list(dataset.iterate_episodes())
     assert len(ours) == len(episodes)
     for a, b in zip(ours, episodes):
         np.testing.assert_array_equal(a.observations, b["observations"])
-        np.testing.assert_allclose(a.actions, b["actions"], rtol=0, atol=1e-6)  # (scaled buffers: unscaling rounds)
+        np.testing.assert_allclose(a.actions, b["actions"], rtol=0, atol=1e-6 if scaled else 0)
         np.testing.assert_allclose(a.rewards, b["rewards"])
         assert bool(a.terminations[-1]) == b["terminated"]
         assert bool(a.truncations[-1]) == (not b["terminated"])
@@ -228,7 +229,7 @@ def test_replay_buffer_to_minari_sb3(minari_tmp, tmp_path):
     dataset = replay_buffer_to_minari(
         rb, "test/replay-v0", "Pendulum-v1", ref_min_score=0.0, ref_max_score=1.0
     )
-    assert_dataset_has(dataset, expected_episodes(log))
+    assert_dataset_has(dataset, expected_episodes(log), scaled=True)
     assert dataset.storage.metadata["ref_max_score"] == 1.0
     assert load_trajectories("test/replay-v0").n_steps == 150
 
@@ -237,7 +238,7 @@ def test_replay_buffer_to_minari_sb3(minari_tmp, tmp_path):
     kept = {k: v[-64:] for k, v in log.items()}
     save_to_pkl(tmp_path / "rb.pkl", rb)
     dataset = replay_buffer_to_minari(tmp_path / "rb.pkl", "test/replay-full-v0", gym.make("Pendulum-v1"))
-    assert_dataset_has(dataset, expected_episodes(kept))
+    assert_dataset_has(dataset, expected_episodes(kept), scaled=True)
 
 
 class ActionLog(gym.Wrapper):
@@ -272,6 +273,24 @@ def test_replay_buffer_of_an_sb3_run_stores_the_env_actions(minari_tmp):
         replay_buffer_to_minari(rb, "test/raw-v0", "Pendulum-v1")
     dataset = replay_buffer_to_minari(rb, "test/raw-v0", "Pendulum-v1", actions_scaled=False)
     assert_dataset_has(dataset, expected_episodes(log))
+    # The buffer's own bounds (what SB3 scaled with) must be the env's.
+    narrow = gym.wrappers.RescaleAction(gym.make("Pendulum-v1"), -1.5, 1.5)
+    with pytest.raises(DatasetError, match="recorded with action bounds.*Pass the environment the buffer was recorded on"):
+        replay_buffer_to_minari(model.replay_buffer, "test/narrow-v0", narrow)
+
+
+def test_unscaled_actions_stay_inside_asymmetric_bounds(minari_tmp):
+    """a = 1 maps to low + (high - low), which float32 can round one ulp above high: clipped into the Box."""
+    env = gym.wrappers.RescaleAction(gym.make("Pendulum-v1"), np.float32(-0.4), np.float32(0.3))
+    space = env.action_space
+    rb = ReplayBuffer(50, env.observation_space, space, device="cpu", n_envs=1)
+    stored = np.array([-1.0, 1.0, 0.0, 1.0, -1.0, 0.5], np.float32)
+    for t, a in enumerate(stored):
+        obs = np.zeros((1, 3), np.float32)
+        rb.add(obs, obs, np.array([[a]]), np.zeros(1, np.float32), np.array([t == 5]), [{"TimeLimit.truncated": False}])
+    actions = next(replay_buffer_to_minari(rb, "test/asym-v0", env).iterate_episodes()).actions[:, 0]
+    assert all(space.contains(np.array([a], np.float32)) for a in actions)
+    np.testing.assert_allclose(actions, -0.4 + 0.5 * (stored.astype(np.float64) + 1) * 0.7, rtol=0, atol=1e-7)
 
 
 def test_replay_buffer_in_unit_bounds_is_kept_bit_for_bit(minari_tmp):
@@ -373,18 +392,31 @@ def test_collect_with_a_sequence_model_carries_its_context(minari_tmp):
     model = DT("MlpSeqPolicy", gym.make("Pendulum-v1"), dataset="test/pend/random-v0", batch_size=16, context_len=4,
                seed=0, policy_kwargs=dict(embed_dim=16, n_heads=1, dropout=0.0))
     model.learn(3)
-    dataset = collect_dataset("Pendulum-v1", model, "test/pend/dt-v0", 40, seed=7, deterministic=True)
-    recorded = next(dataset.iterate_episodes()).actions
+    short = gym.make("Pendulum-v1", max_episode_steps=15)  # 40 steps: episodes of 15, 15 and 10 steps
+    dataset = collect_dataset(short, model, "test/pend/dt-v0", 40, seed=7, deterministic=True)
+    recorded = [ep.actions for ep in dataset.iterate_episodes()]
+    assert [len(a) for a in recorded] == [15, 15, 10]
 
-    venv = model.wrap_env(gym.make("Pendulum-v1"))
-    venv.seed(7)
-    obs, state, episode_start, expected = venv.reset(), None, np.ones(1, bool), []
-    for _ in range(40):
-        action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
-        obs, _, done, _ = venv.step(action)
-        episode_start = done
-        expected.append(action[0])
-    np.testing.assert_allclose(recorded, np.array(expected), rtol=0, atol=1e-5)
+    for i, actions in enumerate(recorded):  # episode i is reset with seed 7 + i
+        venv = model.wrap_env(gym.make("Pendulum-v1", max_episode_steps=15))
+        venv.seed(7 + i)
+        obs, state, episode_start, expected = venv.reset(), None, np.ones(1, bool), []
+        for _ in range(len(actions)):
+            action, state = model.predict(obs, state=state, episode_start=episode_start, deterministic=True)
+            obs, _, episode_start, _ = venv.step(action)
+            expected.append(action[0])
+        np.testing.assert_allclose(actions, np.array(expected), rtol=0, atol=1e-5)
     # (the check has teeth: acting as if every step began an episode gives other actions)
-    first_step_only = [model.predict(o[None], deterministic=True)[0][0] for o in next(dataset.iterate_episodes()).observations[:40]]
-    assert np.abs(np.array(first_step_only) - recorded).max() > 1e-3
+    first = next(dataset.iterate_episodes())
+    first_step_only = [model.predict(o[None], deterministic=True)[0][0] for o in first.observations[:15]]
+    assert np.abs(np.array(first_step_only) - first.actions).max() > 1e-3
+
+    # A thin wrapper whose predict forwards **kwargs is called the SB3 way too (state and episode_start passed on;
+    # rewards only to a predict that names them).
+    class Wrapper:
+        def predict(self, obs, rewards=None, **kwargs):
+            return model.predict(obs, rewards=rewards, **kwargs)
+
+    wrapped = collect_dataset(short, Wrapper(), "test/pend/wrapped-v0", 40, seed=7, deterministic=True)
+    for ours, theirs in zip(wrapped.iterate_episodes(), recorded):
+        np.testing.assert_array_equal(ours.actions, theirs)

@@ -894,6 +894,12 @@ def test_evaluate_reports_raw_and_normalised_scores(episodes):
     evaluate(set_by_hand, ToyTargetEnv(), n_episodes=1, target_returns=[2.0])
     set_by_hand.setup_dataset(fewer)
     assert set_by_hand.target_return == 5.0 and not set_by_hand._target_return_rule
+    # A model with no target yet (no dataset) has none after a sweep either: evaluating it alone is an error.
+    unset = DRDT3("MlpSeqPolicy", ToyTargetEnv(), policy_kwargs=TINY, context_len=4)
+    evaluate(unset, ToyTargetEnv(), n_episodes=1, target_returns=[3.0])
+    assert unset.target_return is None
+    with pytest.raises(ValueError, match="no target return yet"):
+        evaluate(unset, ToyTargetEnv(), n_episodes=1)
     # D4RL constants for the D4RL env families when the dataset had none.
     hopper = DRDT3("MlpSeqPolicy", gym.make("Hopper-v5"), policy_kwargs=TINY)
     from sb3_drdt3.evaluation import reference_scores

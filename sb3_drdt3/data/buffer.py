@@ -61,27 +61,55 @@ def _chunked_mean_std(x: np.ndarray, chunk: int = 1 << 16) -> tuple[np.ndarray, 
     return mean, np.sqrt(squares / n)
 
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def check_float32_range(name: str, values: Any, where: str = "") -> None:
+    """Raise a DatasetError where finite values (arrays, or dicts of them) lie beyond float32's range.
+
+    The buffer keeps float32 copies, in which such values would become inf. ``where``: e.g. " of episode 3".
+    """
+    if isinstance(values, Mapping):
+        for key, value in values.items():
+            check_float32_range(f"{name}[{key!r}]", value, where)
+        return
+    array = np.asarray(values)
+    if array.dtype.kind != "f" or array.dtype.itemsize <= 4:
+        return
+    beyond = np.isfinite(array) & (np.abs(array) > _FLOAT32_MAX)
+    if beyond.any():
+        rows = beyond.reshape(len(array), -1).any(axis=1) if array.ndim else beyond.reshape(1)
+        first = int(np.flatnonzero(rows)[0])
+        raise DatasetError(
+            f"{name}{where} have {int(beyond.sum())} value(s) beyond float32's range (|x| > 3.4e38), which the "
+            f"buffer would store as inf; the first at step {first}: {array[first] if array.ndim else array}. "
+            "Rescale or clean the data before loading it."
+        )
+
+
 def _check_finite(name: str, array: np.ndarray, episode_starts: np.ndarray, raw: np.ndarray | None = None) -> None:
     """Raise a DatasetError naming the first non-finite step of ``array`` (the float32 copy the buffer keeps).
 
-    ``raw``: the array as given, to tell values that were finite but beyond float32's range (~3.4e38) apart.
+    ``raw``: the array as given (same shape), to tell values that were finite but beyond float32's range
+    (~3.4e38) apart from NaN/inf in the data.
     """
     finite = np.isfinite(array)
     if finite.all():
         return
-    bad_rows = ~finite.reshape(len(array), -1).all(axis=1)
+    overflowed = ~finite & np.isfinite(raw) if raw is not None else np.zeros_like(finite)
+    bad = overflowed if overflowed.any() else ~finite
+    bad_rows = bad.reshape(len(array), -1).any(axis=1)
     first = int(np.flatnonzero(bad_rows)[0])
     episode = int(np.searchsorted(episode_starts, first, side="right") - 1)
-    n_bad = int((~finite).sum())
     where = f"the first at step {first} (episode {episode}, timestep {first - int(episode_starts[episode])})"
-    if raw is not None and np.isfinite(np.asarray(raw)[first]).all():
+    if overflowed.any():
         raise DatasetError(
-            f"{name} have {n_bad} value(s) beyond float32's range (|x| > 3.4e38), which the buffer stores as inf; "
-            f"{where}: {np.asarray(raw)[first]}. Rescale or clean the data before loading it."
+            f"{name} have {int(overflowed.sum())} value(s) beyond float32's range (|x| > 3.4e38), which the buffer "
+            f"stores as inf; {where}: {np.asarray(raw)[first]}. Rescale or clean the data before loading it."
         )
     raise DatasetError(
-        f"{name} contain {n_bad} NaN/inf value(s) in {int(bad_rows.sum())} step(s); {where}. Clean the data (drop "
-        "or repair those steps/episodes) before loading it."
+        f"{name} contain {int(bad.sum())} NaN/inf value(s) in {int(bad_rows.sum())} step(s); {where}. Clean the "
+        "data (drop or repair those steps/episodes) before loading it."
     )
 
 
@@ -251,8 +279,8 @@ class TrajectoryBuffer:
         if not np.isfinite(self.returns_to_go).all():
             first = int(np.flatnonzero(~np.isfinite(self.returns_to_go))[0])
             raise DatasetError(
-                f"The returns-to-go overflow float32 (the first at step {first}: the rewards of its episode sum "
-                "beyond 3.4e38). Rescale the rewards before loading the data."
+                f"The returns-to-go overflow float32: the rewards from step {first} to its episode's end sum beyond "
+                "3.4e38. Rescale the rewards before loading the data."
             )
         self.timesteps = np.arange(n_steps, dtype=np.int64) - np.repeat(
             self.episode_starts, self.episode_lengths
@@ -359,6 +387,7 @@ class TrajectoryBuffer:
                     f"Length mismatch in episode {i}: rewards has {length} steps, so actions must have shape "
                     f"({length}, *{act_shape}), got {actions.shape}."
                 )
+            check_float32_range("observations", episode["observations"], f" of episode {i}")
             obs = flatten_observation(episode["observations"], observation_space)
             if obs.ndim != 2 or obs.shape[0] not in (length, length + 1):
                 raise DatasetError(

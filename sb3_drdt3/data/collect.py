@@ -83,8 +83,10 @@ class _ModelActor:
             params = inspect.signature(model.predict).parameters
         except (TypeError, ValueError):  # (a predict without a signature: SB3's call)
             params = {"state": None, "episode_start": None}
-        # (SB3 models take state and episode_start; a duck-typed predict(obs, deterministic) is called as it is)
-        self.takes_state = "state" in params and "episode_start" in params
+        # (SB3 models take state and episode_start, and so does a wrapper's predict(*args, **kwargs); a duck-typed
+        # predict(obs, deterministic) is called as it is)
+        forwards = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+        self.takes_state = forwards or ("state" in params and "episode_start" in params)
         self.takes_rewards = "rewards" in params
         self.new_episode()
 
@@ -346,6 +348,7 @@ def _from_sb3_buffer(buffer: Any) -> dict[str, Any]:
         )
         timeouts = np.zeros_like(dones)
     return {
+        "action_space": buffer.action_space,
         "observations": observations,
         "next_observations": next_observations,
         "actions": pick(buffer.actions).reshape(len(order), *buffer.action_space.shape),
@@ -359,8 +362,9 @@ def _unscale_actions(actions: np.ndarray, action_space: spaces.Box, source: str)
     """Map actions stored scaled to [-1, 1] back to the env's bounds, as SB3's ``policy.unscale_action``.
 
     SB3's off-policy algorithms (SAC, TD3, DDPG, TQC) store ``scale_action(action)`` in their replay buffer
-    and step the env with ``low + 0.5 (a + 1) (high - low)``. Bounds of exactly [-1, 1] are left as they are
-    (the map is the identity there; skipping it keeps the stored values bit for bit).
+    and step the env with ``low + 0.5 (a + 1) (high - low)``; this is that formula, clipped to the bounds
+    (float32 rounding can put ``a = 1`` one ulp above ``high``, outside the Box). Bounds of exactly [-1, 1]
+    keep the stored values bit for bit: there the map is the identity up to SB3's own float32 rounding.
     """
     low, high = action_space.low, action_space.high
     actions = np.asarray(actions)
@@ -374,7 +378,7 @@ def _unscale_actions(actions: np.ndarray, action_space: spaces.Box, source: str)
         )
     if np.all(low == -1) and np.all(high == 1):
         return actions
-    return (low + 0.5 * (actions + 1.0) * (high - low)).astype(action_space.dtype)
+    return np.clip(low + 0.5 * (actions + 1.0) * (high - low), low, high).astype(action_space.dtype)
 
 
 def _slice(obs: Any, start: int, stop: int) -> Any:
@@ -423,9 +427,11 @@ def replay_buffer_to_minari(
     :param overwrite: replace an existing dataset with this id (once the new one is complete)
     :param algorithm_name: algorithm that filled the buffer
     :param actions_scaled: whether the stored actions are scaled to [-1, 1], as SB3's off-policy algorithms
-        (SAC, TD3, DDPG, TQC) store them; they are then mapped back to the env's action bounds (the actions
-        the env received). None (default): True for an SB3 replay buffer (object or pickle), False for an
-        npz/dict. Pass False for an SB3 buffer filled by hand with the env's own actions.
+        (SAC, TD3, DDPG, TQC) store them; they are then mapped back to the env's action bounds with SB3's
+        ``unscale_action`` (the actions the env was stepped with, clipped to the bounds). None (default): True
+        for an SB3 replay buffer (object or pickle), False for an npz/dict. Pass False for an SB3 buffer filled
+        by hand with the env's own actions (actions outside [-1, 1] are an error under True, but ones inside it
+        cannot be told apart).
     :param minari_kwargs: other ``minari.create_dataset_from_buffers`` metadata
     :return: the written dataset
     """
@@ -453,6 +459,15 @@ def replay_buffer_to_minari(
             f"has {action_space.shape}. Pass the environment the buffer was recorded on."
         )
     if data["sb3"] if actions_scaled is None else actions_scaled:
+        recorded = data.get("action_space")
+        if isinstance(recorded, spaces.Box) and not (
+            np.array_equal(recorded.low, action_space.low) and np.array_equal(recorded.high, action_space.high)
+        ):
+            raise DatasetError(
+                f"The replay buffer was recorded with action bounds [{recorded.low}, {recorded.high}] but the env has "
+                f"[{action_space.low}, {action_space.high}]: its scaled actions would be mapped to the wrong bounds. "
+                "Pass the environment the buffer was recorded on."
+            )
         actions = _unscale_actions(actions, action_space, "The replay buffer")
     if next_obs is None:
         warnings.warn(

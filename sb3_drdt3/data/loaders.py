@@ -30,7 +30,7 @@ from sb3_drdt3.data._minari import (
     open_minari,
     split_flat_episodes,
 )
-from sb3_drdt3.data.buffer import TrajectoryBuffer
+from sb3_drdt3.data.buffer import TrajectoryBuffer, check_float32_range
 from sb3_drdt3.data.checks import check_action_space, check_step_arrays
 from sb3_drdt3.data.d4rl import D4RL_REQUIRED_KEYS
 from sb3_drdt3.data.errors import DatasetError
@@ -320,6 +320,7 @@ def _from_flat_arrays(
                     for k, v in raw_obs.items()
                 }
             )
+        check_float32_range("observations", raw_obs)
         observations = flatten_observation({k: np.asarray(v) for k, v in raw_obs.items()}, observation_space)
     else:
         observations = np.asarray(raw_obs)
