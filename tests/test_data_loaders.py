@@ -197,6 +197,13 @@ def test_missing_file(tmp_path, name):
         load_trajectories(path)
 
 
+def test_missing_directory_is_a_path_error_not_a_store_lookup(tmp_path, minari_tmp):
+    for source in (tmp_path / "my_datasets" / "pendulum", "./my_datasets/pendulum", str(tmp_path / "absent")):
+        with pytest.raises(DatasetError, match=r"does not exist\. Check the path") as info:
+            load_trajectories(source)
+        assert "local Minari store" not in str(info.value)
+
+
 def test_file_without_required_keys(tmp_path, make_d4rl_arrays):
     data = make_d4rl_arrays(n_episodes=3)
     partial = {k: data[k] for k in ("observations", "actions", "terminals")}

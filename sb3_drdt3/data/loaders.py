@@ -109,6 +109,12 @@ def load_trajectories(
         elif path.suffix.lower() in FILE_SUFFIXES or path.is_file():
             arrays = _read_file(path)
             buffer = _from_flat_arrays(arrays, env_obs_space, env_act_space, env_spec, str(path), kwargs)
+        elif isinstance(source, os.PathLike) or str(source).startswith(("/", ".", "~")):
+            # (a path, not a Minari id: ids look like "namespace/name-v0" and name the local store's folders)
+            raise DatasetError(
+                f"{str(source)!r} does not exist. Check the path (a Minari dataset directory or a .hdf5/.h5/.npz "
+                "file), or pass a Minari dataset id such as 'mujoco/hopper/medium-v0'."
+            )
         else:
             buffer = _from_minari(load_minari(str(source)), seed=seed)
     elif isinstance(source, Mapping):
