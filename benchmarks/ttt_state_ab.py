@@ -22,7 +22,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
-from train_speed import DATASET, make_model  # noqa: E402
+from train_speed import DATASET, cpu_ms_per_step, make_model  # noqa: E402
 
 import sb3_drdt3.nn.ttt as ttt  # noqa: E402
 
@@ -59,12 +59,7 @@ def main() -> None:
     for r in range(args.rounds):
         for name, model in models.items():
             ttt._apply_state = variants[name]
-            steps = []
-            for _ in range(args.iters):
-                c0 = time.process_time()
-                model.train_step(buffer)
-                steps.append(time.process_time() - c0)
-            times[name].append(1000 * float(np.median(steps)))
+            times[name].append(cpu_ms_per_step(model, buffer, args.iters))
         print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.1f} ms" for k, v in times.items()), flush=True)
     best = {k: min(v) for k, v in times.items()}
     median = {k: float(np.median(v)) for k, v in times.items()}
