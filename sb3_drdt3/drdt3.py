@@ -16,7 +16,7 @@ import io
 import os
 import time
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -458,6 +458,23 @@ class DRDT3(BaseAlgorithm):
         self._target_return_applied = False
         if self._dataset_ready:
             self._init_from_buffer(self._buffer)  # type: ignore[arg-type]
+
+    @contextlib.contextmanager
+    def _target_return_kept(self) -> Iterator[None]:
+        """Restore the target return afterwards, and whether the paper's rule (``target_return=None``) is in
+        force for a later :meth:`setup_dataset` (target sweeps set other targets meanwhile)."""
+        value = float(self.policy.target_return.item())
+        names = ("_target_return_rule", "_target_return_applied")
+        saved = {name: self.__dict__[name] for name in names if name in self.__dict__}  # (older zips lack some)
+        try:
+            yield
+        finally:
+            self.policy.set_target_return(value)
+            for name in names:
+                if name in saved:
+                    self.__dict__[name] = saved[name]
+                else:
+                    self.__dict__.pop(name, None)
 
     def set_target_return(self, target_return: float) -> None:
         """Change the return-to-go new episodes start from (e.g. to sweep target returns)."""

@@ -84,13 +84,8 @@ def evaluate(
             "or setup_dataset): call model.setup_dataset(), set model.target_return, or pass target_returns=[...]."
         )
     targets = [own_target] if target_returns is None else list(target_returns)
-    # The sweep sets the policy's target; afterwards the model is as it was: its target value, and whether the
-    # paper's rule (target_return=None) is still in force for a later setup_dataset.
-    saved_value = float(model.policy.target_return.item())
-    flag_names = ("_target_return_rule", "_target_return_applied")
-    saved_flags = {k: model.__dict__[k] for k in flag_names if k in model.__dict__}  # (older zips lack some)
     results = []
-    try:
+    with model._target_return_kept():  # (the model's target, and whether the paper's rule holds, as they were)
         for target in targets:
             model.set_target_return(float(target))
             returns, lengths = evaluate_policy(
@@ -111,11 +106,4 @@ def evaluate(
                     normalization=source,
                 )
             )
-    finally:
-        model.policy.set_target_return(saved_value)
-        for name in flag_names:
-            if name in saved_flags:
-                model.__dict__[name] = saved_flags[name]
-            else:
-                model.__dict__.pop(name, None)
     return results[0] if target_returns is None else results

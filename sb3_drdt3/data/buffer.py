@@ -87,29 +87,18 @@ def check_float32_range(name: str, values: Any, where: str = "") -> None:
         )
 
 
-def _check_finite(name: str, array: np.ndarray, episode_starts: np.ndarray, raw: np.ndarray | None = None) -> None:
-    """Raise a DatasetError naming the first non-finite step of ``array`` (the float32 copy the buffer keeps).
-
-    ``raw``: the array as given (same shape), to tell values that were finite but beyond float32's range
-    (~3.4e38) apart from NaN/inf in the data.
-    """
+def _check_finite(name: str, array: np.ndarray, episode_starts: np.ndarray) -> None:
     finite = np.isfinite(array)
     if finite.all():
         return
-    overflowed = ~finite & np.isfinite(raw) if raw is not None else np.zeros_like(finite)
-    bad = overflowed if overflowed.any() else ~finite
-    bad_rows = bad.reshape(len(array), -1).any(axis=1)
+    bad_rows = ~finite.reshape(len(array), -1).all(axis=1)
     first = int(np.flatnonzero(bad_rows)[0])
     episode = int(np.searchsorted(episode_starts, first, side="right") - 1)
-    where = f"the first at step {first} (episode {episode}, timestep {first - int(episode_starts[episode])})"
-    if overflowed.any():
-        raise DatasetError(
-            f"{name} have {int(overflowed.sum())} value(s) beyond float32's range (|x| > 3.4e38), which the buffer "
-            f"stores as inf; {where}: {np.asarray(raw)[first]}. Rescale or clean the data before loading it."
-        )
+    n_bad = int((~finite).sum())
     raise DatasetError(
-        f"{name} contain {int(bad.sum())} NaN/inf value(s) in {int(bad_rows.sum())} step(s); {where}. Clean the "
-        "data (drop or repair those steps/episodes) before loading it."
+        f"{name} contain {n_bad} NaN/inf value(s) in {int(bad_rows.sum())} step(s); the first at step {first} "
+        f"(episode {episode}, timestep {first - int(episode_starts[episode])}). Clean the data (drop or repair "
+        "those steps/episodes) before loading it."
     )
 
 
@@ -217,13 +206,11 @@ class TrajectoryBuffer:
 
         self.episode_lengths = episode_lengths.astype(np.int64)
         self.episode_starts = np.concatenate([[0], np.cumsum(self.episode_lengths)[:-1]]).astype(np.int64)
-        stored: dict[str, np.ndarray] = {}  # the float32 arrays the buffer keeps
         for name, array in (("observations", observations), ("actions", actions), ("rewards", rewards)):
             if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
                 raise DatasetError(f"{name} must be numeric, got dtype {array.dtype}.")
-            with np.errstate(over="ignore"):
-                stored[name] = np.ascontiguousarray(array, dtype=np.float32)
-            _check_finite(name, stored[name], self.episode_starts, raw=array)
+            check_float32_range(name, array)  # (finite values that would be inf in the float32 copies below)
+            _check_finite(name, array, self.episode_starts)
 
         # Spaces
         self._observation_space_inferred = observation_space is None
@@ -253,7 +240,9 @@ class TrajectoryBuffer:
         self.action_space = action_space
         self.flat_observation_space = flatten_space(observation_space)
 
-        self.observations, self.actions, self.rewards = stored["observations"], stored["actions"], stored["rewards"]
+        self.observations = np.ascontiguousarray(observations, dtype=np.float32)
+        self.actions = np.ascontiguousarray(actions, dtype=np.float32)
+        self.rewards = np.ascontiguousarray(rewards, dtype=np.float32)
         self.terminations = terminations.astype(bool)
 
         self.action_low = np.asarray(action_space.low, dtype=np.float32).reshape(-1)

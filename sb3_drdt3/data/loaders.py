@@ -96,7 +96,7 @@ def load_trajectories(
     if isinstance(source, minari.MinariDataset):
         buffer = _from_minari(source, seed=seed)
     elif isinstance(source, (str, os.PathLike)):
-        path = pathlib.Path(source)
+        path = pathlib.Path(source).expanduser()
         if path.is_dir():
             data_path = path / "data" if (path / "data" / "metadata.json").exists() else path
             if not (data_path / "metadata.json").exists():
