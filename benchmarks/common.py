@@ -139,11 +139,36 @@ def commit_id() -> str:
         return "unknown"
 
 
+def machine_info() -> dict:
+    """What a run's numbers depend on beyond the code: the CPU model and the torch / MuJoCo / gymnasium versions.
+
+    Datasets rebuilt on another CPU differ (session 14: the same seeded hopper-medium build gave a normalised mean
+    of 47.5 on an AMD EPYC with MuJoCo 4.0.1 or 4.2.0 against 48.8 on the earlier Intel machines), so every stored
+    run says where it ran.
+    """
+    import platform
+    from importlib import metadata
+
+    cpu = platform.processor() or "unknown"
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    versions = {}
+    for package in ("torch", "mujoco", "gymnasium", "minari"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    return {"cpu": cpu, **versions}
+
+
 def recorded_run(spec: dict, run: Callable[[dict], dict]) -> tuple[dict | None, dict]:
     """``run(spec)``, timed, with the header every stored run carries.
 
-    :return: ``(body, header)``: ``run``'s result and ``{**spec, budget, commit, started_at, wall_s,
-        loadavg_before, loadavg_after}``; when ``run`` raises, ``(None, {**spec, started_at, error})``
+    :return: ``(body, header)``: ``run``'s result and ``{**spec, budget, commit, machine, started_at, wall_s,
+        loadavg_before, loadavg_after}`` (``machine``: :func:`machine_info`); when ``run`` raises, ``(None, {**spec, started_at, error})``
         (a failed run is recorded, not lost).
     """
     started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
@@ -159,6 +184,7 @@ def recorded_run(spec: dict, run: Callable[[dict], dict]) -> tuple[dict | None, 
         **spec,
         "budget": {"steps": spec["steps"], "batch_size": spec["batch_size"]},
         "commit": commit,
+        "machine": machine_info(),
         "started_at": started,
         "wall_s": wall_s,
         "loadavg_before": load_before,

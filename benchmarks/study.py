@@ -186,10 +186,13 @@ GRIDS: dict[str, dict] = {
 }
 
 
-def best_return(dataset: str) -> float:
+def data_summary(dataset: str) -> dict:
+    """What identifies the local build of ``dataset`` (a rebuild on another CPU differs: ``common.machine_info``)."""
     from sb3_drdt3.data import load_trajectories
 
-    return float(np.max(load_trajectories(DATASETS[dataset]).episode_returns))
+    buffer = load_trajectories(DATASETS[dataset])
+    return {"n_steps": int(buffer.n_steps), "n_episodes": int(buffer.n_episodes),
+            "mean_return": float(np.mean(buffer.episode_returns)), "best_return": float(np.max(buffer.episode_returns))}
 
 
 def library_heads() -> int:
@@ -886,11 +889,11 @@ def main() -> None:
     if args.table_only or args.backfill_conditioning or args.backfill_final_eval:
         write_report(load_runs(args.out), args.grid)
         return
-    best = {ds: best_return(ds) for ds in {ds for _, ds, _ in cfg["runs"]}}
+    data = {ds: data_summary(ds) for ds in {ds for _, ds, _ in cfg["runs"]}}
     specs = [
         dict(study=args.grid, algo=algo, dataset=ds, seed=seed, steps=cfg["steps"], eval_every=cfg["eval_every"],
              batch_size=args.batch_size, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, eta=ETA,
-             target_return=ETA * best[ds], learning_rate=args.learning_rate, warmup_steps=cfg["steps"] // 10,
+             target_return=ETA * data[ds]["best_return"], data=data[ds], learning_rate=args.learning_rate, warmup_steps=cfg["steps"] // 10,
              context_len=args.context_len, precision=args.precision, compile=args.compile, threads=args.threads,
              **({"n_heads": library_heads()} if algo == "d3rlpy_dt" else {}))  # d3rlpy's DT at our size
         for algo, ds, seed in cfg["runs"]
