@@ -255,8 +255,10 @@ def test_evaluate_policy_with_four_envs_of_different_episode_lengths(episodes):
     for i, n in enumerate(lengths):  # the episode length tells which env an episode came from
         from_env = [r for r, length in zip(returns, ep_lengths) if length == n]
         alone, alone_contexts = hand_loop(model, ToyTargetEnv(ep_len=n), seed=11 + i, n_episodes=2)
-        np.testing.assert_allclose(from_env, alone, rtol=0, atol=1e-5, err_msg=f"env {i} ({n}-step episodes)")
-        np.testing.assert_allclose(contexts[i], alone_contexts, rtol=0, atol=1e-5, err_msg=f"env {i} contexts")
+        # (batched and one-row matmuls round differently on some CPUs, e.g. 1.03e-5 on a 10-step return on an
+        # AMD EPYC; a bookkeeping error moves the return-to-go by a whole step's reward, order 0.1-1 here)
+        np.testing.assert_allclose(from_env, alone, rtol=0, atol=1e-4, err_msg=f"env {i} ({n}-step episodes)")
+        np.testing.assert_allclose(contexts[i], alone_contexts, rtol=0, atol=1e-4, err_msg=f"env {i} contexts")
 
 
 def test_raw_env_without_reward_feedback_gives_a_clear_error(episodes):

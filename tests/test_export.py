@@ -429,7 +429,9 @@ def test_runtime_errors(drdt3_onnx: Path, monkeypatch: pytest.MonkeyPatch, tmp_p
     value = onnx.helper.make_tensor_value_info
     graph = onnx.helper.make_graph([node], "g", [value("x", onnx.TensorProto.FLOAT, [1])],
                                    [value("y", onnx.TensorProto.FLOAT, [1])])
-    onnx.save(onnx.helper.make_model(graph), tmp_path / "other.onnx")
+    # (an explicit opset: onnx's newest default can be one onnxruntime does not load yet, e.g. 29 in onnx 1.24)
+    model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 17)])
+    onnx.save(model, tmp_path / "other.onnx")
     with pytest.raises(ValueError, match="not written by sb3_drdt3.export.export_onnx"):
         OnnxSeqPolicy(tmp_path / "other.onnx")
     monkeypatch.setitem(sys.modules, "onnxruntime", None)

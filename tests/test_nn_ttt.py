@@ -165,7 +165,8 @@ def test_left_padding_invariance(inner, L, mb):
             out = layer(xp, mask, form=form)
             for r, n in enumerate(lengths):
                 ref = layer(xp[r : r + 1, Lp - n :], form=form)
-                torch.testing.assert_close(out[r : r + 1, Lp - n :], ref, atol=1e-6, rtol=0)
+                # (fp32 sums of another length round differently: 1.7e-6 seen on an AMD EPYC)
+                torch.testing.assert_close(out[r : r + 1, Lp - n :], ref, atol=1e-5, rtol=0)
 
 
 def test_fully_padded_rows_are_finite():
