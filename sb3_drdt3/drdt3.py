@@ -12,6 +12,7 @@ so the paper's comparison is three class names.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import io
 import os
 import time
@@ -53,6 +54,8 @@ from sb3_drdt3.wrappers import VecRewardFeedback
 SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
 
 _UNSET: Any = object()  # (an argument not given)
+# True while SB3's `load` moves a zip's weights in: the zip's own target-return flags are in force then.
+_LOADING: contextvars.ContextVar[bool] = contextvars.ContextVar("sb3_drdt3_loading", default=False)
 
 
 def _cpu_flags() -> set[str] | None:
@@ -117,7 +120,10 @@ class DRDT3(BaseAlgorithm):
     :param dt3_loss_reduction: how the DT3 loss reduces the action dimensions: ``"sum"`` (the paper's
         ``||a - a~||_1 / (K a_max)``: summed over dimensions, averaged over the real steps; actions are
         scaled so that ``a_max = 1``) or ``"mean"`` (averaged over dimensions too, as DT's MSE; before
-        0.2 this was DRDT3's only reduction, an effective ``zeta / act_dim``).
+        0.2 this was DRDT3's only reduction). The diffusion loss is the mean over action dimensions of
+        the squared noise error (as DDPM and Diffusion-QL code compute it), so against it ``"sum"`` weighs
+        the DT3 term ``zeta * act_dim`` per dimension and ``"mean"`` weighs it ``zeta``. The paper writes
+        both terms as norms (sums over dimensions); read literally, its balance is ``"mean"``'s.
     :param refiner_stop_gradient: detach the coarse action the refiner is conditioned on, so that
         the diffusion loss trains the refiner only and the sequence model learns from ``L_dt3`` alone
         (not in the paper: a measured option, see ``benchmarks/README.md``).
@@ -273,10 +279,8 @@ class DRDT3(BaseAlgorithm):
     # ------------------------------------------------------------------ set-up
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
-        # Models saved before these options existed load with the behaviour they were trained with.
-        for name, old in (("dt3_loss_reduction", "mean"), ("refiner_stop_gradient", False),
-                          ("precision", "fp32"), ("compile", False)):
-            self.__dict__.setdefault(name, old)
+        # (zips saved before an option existed get the value they were trained with from `load`: see
+        # `serialization.LEGACY_DEFAULTS`)
         self._load_legacy_attributes()
         self._amp_dtype = self._resolve_precision()
         self._compiled_losses = None
@@ -298,6 +302,8 @@ class DRDT3(BaseAlgorithm):
             **policy_kwargs,
         )
         self.policy = self.policy.to(self.device)
+        if hasattr(self.policy, "n_heads"):  # saved with the model: a later default cannot change a loaded network
+            self.policy_kwargs.setdefault("n_heads", self.policy.n_heads)
         if self.compile:
             self.policy.compile()  # acting too: predict goes through the policy's __call__ (compiled per n_envs)
 
@@ -440,7 +446,8 @@ class DRDT3(BaseAlgorithm):
     def target_return(self) -> float | None:
         """The return-to-go every new episode starts from: the policy's ``target_return`` buffer (saved
         with the weights). ``None`` until chosen or set from the dataset by the paper's rule
-        (:meth:`setup_dataset`). Setting ``None`` goes back to the rule."""
+        (:meth:`setup_dataset`). Setting ``None`` goes back to the rule (applied now if the data is set up,
+        else by the next :meth:`setup_dataset` or ``learn``)."""
         if self.__dict__.get("policy") is None:
             return None
         rule = self.__dict__.get("_target_return_rule", True)
@@ -456,6 +463,7 @@ class DRDT3(BaseAlgorithm):
             return
         self._target_return_rule = True
         self._target_return_applied = False
+        self.policy.set_target_return(0.0)  # (predict acts on no stale target: the fresh model's value)
         if self._dataset_ready:
             self._init_from_buffer(self._buffer)  # type: ignore[arg-type]
 
@@ -642,7 +650,8 @@ class DRDT3(BaseAlgorithm):
             loss = loss + weight * dt3
             out["dt3_loss"] = dt3
         if policy.refiner is not None:
-            # The newest position (K-1) is real in every left-padded window.
+            # The newest position (K-1) is real in every left-padded window. (With DT's uniform window starts
+            # it is never one of an episode's first K-1 steps: `TrajectoryBuffer.sample`.)
             condition = condition[:, -1].detach() if self.refiner_stop_gradient else condition[:, -1]
             with self._autocast():
                 diff = policy.refiner.loss(actions[:, -1], condition)
@@ -717,17 +726,26 @@ class DRDT3(BaseAlgorithm):
         arguments."""
         params = (load_path_or_dict if isinstance(load_path_or_dict, dict)
                   else load_from_zip_file(load_path_or_dict, device=device, load_data=False)[1])
-        table = (params.get("policy") or {}).get("dt3.embed_timestep.weight")
+        policy = params.get("policy") or {}
+        table = policy.get("dt3.embed_timestep.weight")
         if table is None or not self._timestep_table_is_a_guess() or table.shape[0] == self.policy.max_timestep:
             super().set_parameters(params, exact_match=exact_match, device=device)
-            return
-        old_policy, old_size = self.policy, self.policy_kwargs["max_timestep"]
-        self._rebuild_policy(table.shape[0])
-        try:
-            super().set_parameters(params, exact_match=exact_match, device=device)
-        except Exception:
-            self.policy, self.policy_kwargs["max_timestep"] = old_policy, old_size  # (the model as it was)
-            raise
+        else:
+            old_policy, old_size = self.policy, self.policy_kwargs["max_timestep"]
+            self._rebuild_policy(table.shape[0])
+            try:
+                super().set_parameters(params, exact_match=exact_match, device=device)
+            except Exception:
+                self.policy, self.policy_kwargs["max_timestep"] = old_policy, old_size  # (the model as it was)
+                raise
+        # The target return lives in the weights: weights of a model that had one (trained on data, or given
+        # a target) bring it, as chosen, so that `target_return`, `evaluate` and a later `learn` keep it.
+        stats, target = policy.get("stats_initialized"), policy.get("target_return")
+        if _LOADING.get() or target is None:
+            return  # (`load`: the zip's own flags say whether its target was chosen)
+        if (stats is not None and bool(stats)) or float(target) != 0.0:
+            self._target_return_rule = False
+            self._target_return_applied = True
 
     def _excluded_save_params(self) -> list[str]:
         # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)
@@ -795,18 +813,23 @@ class DRDT3(BaseAlgorithm):
         :raises ModelFileError: a truncated, corrupt or non-model file (a ``ValueError``; names the file).
         :raises UnsafeModelError: the file asks for a type outside the allow-list (names the type).
         """
-        source, custom_objects = prepare_load(path, custom_objects, trusted=trusted)
+        source, custom_objects, missing = prepare_load(path, custom_objects, trusted=trusted)
+        kwargs = {**missing, **kwargs}  # (what an older zip lacks: the values it was trained with)
         # (the target lives in the policy's weights, loaded after SB3 sets the kwargs: set it after them)
         target = kwargs.pop("target_return", _UNSET)
-        model = super().load(
-            source,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
+        token = _LOADING.set(True)
+        try:
+            model = super().load(
+                source,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        finally:
+            _LOADING.reset(token)
         if target is not _UNSET:
             model.target_return = target
             if target is None:  # the paper's rule, applied now (else the saved target would act until learn)

@@ -230,6 +230,8 @@ class SeqPolicy(BasePolicy):
             refiner_condition=self.refiner_condition,
             return_scale=self.return_scale,
             lr_schedule=self._dummy_schedule,
+            optimizer_class=self.optimizer_class,  # (as SB3's ActorCriticPolicy: a loaded policy trains on alike)
+            optimizer_kwargs=self.optimizer_kwargs,
         )
         return data
 

@@ -490,14 +490,16 @@ def prepare_load(
     path: str | os.PathLike | io.BufferedIOBase,
     custom_objects: dict[str, Any] | None = None,
     trusted: bool = False,
-) -> tuple[io.BytesIO, dict[str, Any] | None]:
+) -> tuple[io.BytesIO, dict[str, Any] | None, dict[str, Any]]:
     """Read and check a model zip; decode its pickled ``data`` entries safely.
 
     :param path: the model file (SB3 rules: ``path`` or ``path.zip``) or a binary file object.
     :param custom_objects: SB3's replacements for ``data`` entries (those are not decoded).
     :param trusted: skip the allow-list: SB3 unpickles the entries itself (arbitrary code may run).
-    :return: the file's bytes (to hand to SB3's ``load``) and the ``custom_objects`` to pass it:
-        the user's, plus every pickled entry already decoded by :class:`SafeUnpickler`.
+    :return: the file's bytes (to hand to SB3's ``load``), the ``custom_objects`` to pass it (the user's,
+        plus every pickled entry already decoded by :class:`SafeUnpickler`, plus ``policy_kwargs`` with the
+        head count where an older zip lacks it), and the attributes an older zip lacks with the values its
+        model was trained with (:data:`LEGACY_DEFAULTS`; for SB3's ``load`` kwargs, which set attributes).
     :raises FileNotFoundError: no such file.
     :raises ModelFileError: a truncated or corrupt file, or one that is not a model zip.
     :raises UnsafeModelError: an entry needs a type outside the allow-list (and not ``trusted``).
@@ -506,8 +508,11 @@ def prepare_load(
         raise TypeError(f"custom_objects must be a dict or None, got {type(custom_objects).__name__}.")
     raw, name = _read_source(path)
     data = _read_data(raw, name)
+    user = custom_objects or {}
     if trusted:
-        return io.BytesIO(raw), custom_objects
+        stored = data.get("policy_kwargs")
+        entries = _policy_kwargs_entry(raw, data, _UNREAD if _pickled(stored) else stored, skip=user)
+        return io.BytesIO(raw), ({**entries, **user} if entries else custom_objects), _missing_attributes(data)
     decoded: dict[str, Any] = dict(custom_objects or {})
     if "learning_rate" in decoded:
         # `lr_schedule` is rebuilt from `learning_rate` when the model is set up: a replaced learning rate
@@ -527,7 +532,59 @@ def prepare_load(
             raise
         except Exception as error:  # noqa: BLE001 - any failure of a damaged pickle
             raise _corrupt(name, f"entry {key!r} cannot be unpickled ({type(error).__name__}: {error})") from error
-    return io.BytesIO(raw), decoded
+    stored = decoded.get("policy_kwargs") if _pickled(data.get("policy_kwargs")) else data.get("policy_kwargs")
+    return io.BytesIO(raw), {**decoded, **_policy_kwargs_entry(raw, data, stored, skip=user)}, _missing_attributes(data)
+
+
+# Attributes a zip saved before they existed lacks, with the behaviour such a model was trained with. SB3's `load`
+# builds the model with `__init__`'s defaults and then sets the zip's entries, so a missing entry would silently
+# take today's default: `DRDT3.load` hands these to it as attributes to set. (0.1 before `dt3_loss_reduction`
+# existed reduced the DT3 loss by the mean over action dimensions; the other three equal today's defaults.)
+LEGACY_DEFAULTS: dict[str, Any] = {
+    "dt3_loss_reduction": "mean", "refiner_stop_gradient": False, "precision": "fp32", "compile": False,
+}
+# The policy's head count became 4 by default (from 1) after `dt3_loss_reduction` existed; since then every zip
+# records it. A zip without it: the TTT state's shape says it (`W0`: (heads, d, d)), else the era does.
+_TTT_STATE = "dt3.blocks.0.ttt.W0"
+_UNREAD = object()  # a pickled `policy_kwargs` not decoded here (trusted loads): left to SB3 as saved
+
+
+def _missing_attributes(data: dict[str, Any]) -> dict[str, Any]:
+    """The :data:`LEGACY_DEFAULTS` entries the zip's ``data`` lacks."""
+    return {key: value for key, value in LEGACY_DEFAULTS.items() if key not in data}
+
+
+def _policy_kwargs_entry(raw: bytes, data: dict[str, Any], policy_kwargs: Any, skip: dict[str, Any]) -> dict[str, Any]:
+    """``{"policy_kwargs": ...}`` with the head count an older zip's network was built with, where its
+    ``policy_kwargs`` lacks it (else nothing).
+
+    :param policy_kwargs: the zip's ``policy_kwargs`` (decoded), or ``_UNREAD``.
+    :param skip: entries the user replaces (their ``custom_objects``): left alone.
+    """
+    if "policy_kwargs" in skip or not isinstance(policy_kwargs, (dict, type(None))):
+        return {}
+    policy_kwargs = dict(policy_kwargs or {})
+    if "n_heads" in policy_kwargs:
+        return {}
+    heads = None if "ttt_n_heads" in policy_kwargs else _ttt_heads(raw)
+    if heads is None:
+        heads = 4 if "dt3_loss_reduction" in data else 1
+    return {"policy_kwargs": {**policy_kwargs, "n_heads": heads}}
+
+
+def _pickled(entry: Any) -> bool:
+    """Whether a ``data`` entry of the zip is SB3's base64 pickle (else plain JSON)."""
+    return isinstance(entry, dict) and ":serialized:" in entry
+
+
+def _ttt_heads(raw: bytes) -> int | None:
+    """The TTT head count of the zip's policy weights (the first dimension of ``W0``), or None without TTT."""
+    import torch as th
+
+    with zipfile.ZipFile(io.BytesIO(raw)) as archive:
+        state = th.load(io.BytesIO(archive.read("policy.pth")), map_location="cpu", weights_only=True)
+    weight = state.get(_TTT_STATE) if isinstance(state, dict) else None
+    return int(weight.shape[0]) if weight is not None and weight.dim() == 3 else None
 
 
 # ---------------------------------------------------------------------------- rl-zoo's YAML files

@@ -13,7 +13,7 @@ import pytest
 import torch as th
 from toys import TINY, ToyEnv, toy_episodes
 
-from sb3_drdt3 import DRDT3, DT3
+from sb3_drdt3 import DRDT3, DT, DT3
 from sb3_drdt3.data import DatasetError, TrajectoryBuffer
 
 
@@ -143,6 +143,95 @@ def test_zips_saved_before_the_renames_still_load(tmp_path: Path):
     assert "refiner" not in json.loads(zipfile.ZipFile(tmp_path / "resaved.zip").read("data"))
     _as_old_zip(tmp_path / "new.zip", tmp_path / "old_none.zip", None)
     assert DT3.load(tmp_path / "old_none.zip", env=ToyEnv()).target_return is None
+
+
+def _strip_zip(path: Path, out: Path, entries: tuple[str, ...] = (), policy_kwargs: tuple[str, ...] = ()) -> None:
+    """Write ``path`` to ``out`` without the ``data`` entries ``entries`` and the ``policy_kwargs`` keys
+    ``policy_kwargs``: a zip saved before those existed (or were recorded)."""
+    with zipfile.ZipFile(path) as src:
+        members = {name: src.read(name) for name in src.namelist()}
+    data = json.loads(members["data"])
+    for name in entries:
+        data.pop(name)
+    for name in policy_kwargs:
+        data["policy_kwargs"].pop(name)
+    members["data"] = json.dumps(data).encode()
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as dst:
+        for name, content in members.items():
+            dst.writestr(name, content)
+    out.write_bytes(buf.getvalue())
+
+
+def test_new_zips_record_the_head_count(tmp_path: Path):
+    """A later change of the default head count cannot change a saved network: every zip says its count."""
+    model = make(DT, policy_kwargs={"embed_dim": 16, "dropout": 0.0})  # n_heads left to the default
+    model.save(tmp_path / "m.zip")
+    stored = json.loads(zipfile.ZipFile(tmp_path / "m.zip").read("data"))["policy_kwargs"]
+    assert stored["n_heads"] == model.policy.n_heads == 4
+
+
+@pytest.mark.parametrize("cls", [DRDT3, DT])
+def test_zips_from_before_the_head_count_and_reduction_load_as_trained(tmp_path: Path, cls):
+    """0.1 zips: one head by default (not today's 4) and the DT3 loss' mean over action dimensions (not the
+    sum): both restored, so the loaded model acts and trains as the saved one. DT's GPT weights fit any
+    head count, so a wrong count would load silently and act differently."""
+    model = make(cls, policy_kwargs={"embed_dim": 16, "n_heads": 1, "dropout": 0.0}, dt3_loss_reduction="mean")
+    model.learn(3, log_interval=None)
+    model.save(tmp_path / "new.zip")
+    _strip_zip(tmp_path / "new.zip", tmp_path / "old.zip", entries=("dt3_loss_reduction",), policy_kwargs=("n_heads",))
+    old = cls.load(tmp_path / "old.zip", env=ToyEnv(), dataset=toy_episodes())
+    assert old.policy.n_heads == 1 and old.dt3_loss_reduction == "mean"
+    obs = ToyEnv().reset(seed=0)[0]
+    np.testing.assert_allclose(old.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
+                               atol=1e-6)
+    batch = model.policy.batch_to_tensors(model._buffer.sample(8, 3, rng=np.random.default_rng(1)))
+    expected = model.compute_losses(*batch)["dt3_loss"].item()
+    assert old.compute_losses(*batch)["dt3_loss"].item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_zip_without_a_head_count_takes_it_from_the_ttt_state(tmp_path: Path):
+    """A zip of the era after the default became 4 but before zips recorded it: TTT's state says the count."""
+    model = make(DT3, policy_kwargs={"embed_dim": 16, "n_heads": 2, "dropout": 0.0})
+    model.learn(2, log_interval=None)
+    model.save(tmp_path / "new.zip")
+    _strip_zip(tmp_path / "new.zip", tmp_path / "old.zip", policy_kwargs=("n_heads",))
+    old = DT3.load(tmp_path / "old.zip", env=ToyEnv())
+    assert old.policy.n_heads == 2 and old.dt3_loss_reduction == "sum"
+    obs = ToyEnv().reset(seed=0)[0]
+    np.testing.assert_array_equal(old.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+    # the user's own policy_kwargs replacement wins (theirs to get right)
+    forced = DT3.load(tmp_path / "new.zip", env=ToyEnv(),
+                      custom_objects={"policy_kwargs": {"embed_dim": 16, "n_heads": 2, "dropout": 0.0}})
+    assert forced.policy.n_heads == 2
+
+
+def test_set_parameters_brings_the_target_return(tmp_path: Path):
+    """Weights moved into a fresh model (``set_parameters``) bring the target the trained model acts on:
+    ``target_return`` reports it, ``evaluate`` runs and a later ``learn`` keeps it (SB3 users copy weights
+    this way)."""
+    trained = make(target_return=12.5)
+    trained.learn(2, log_interval=None)
+    for source in (trained.get_parameters(), tmp_path / "m.zip"):
+        trained.save(tmp_path / "m.zip")
+        fresh = make()
+        assert fresh.target_return is None or fresh.target_return != 12.5
+        fresh.set_parameters(source)
+        assert fresh.target_return == pytest.approx(12.5)
+        fresh.learn(1, log_interval=None)
+        assert fresh.target_return == pytest.approx(12.5)
+        assert float(fresh.policy.target_return) == pytest.approx(12.5)
+
+
+def test_target_return_none_leaves_no_stale_target():
+    """Setting ``target_return = None`` before the data is set up: ``predict`` no longer starts from the old
+    target (the property says None, and the buffer agrees), and the data's rule applies once it is set up."""
+    model = make(target_return=7.0)
+    model.target_return = None
+    assert model.target_return is None and float(model.policy.target_return) == 0.0
+    model.setup_dataset()
+    best = max(float(np.sum(ep["rewards"])) for ep in toy_episodes())
+    assert model.target_return == pytest.approx(best, rel=1e-6)
 
 
 def test_refiner_type_and_its_old_name():

@@ -42,6 +42,17 @@ def test_policy_file_round_trip(tmp_path: Path, kwargs) -> None:
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], expected)
 
 
+def test_policy_file_keeps_the_optimizer(tmp_path: Path) -> None:
+    """As SB3's ActorCriticPolicy: the optimizer class and its settings come back with the file, so a loaded
+    policy trains as the saved one did (before, it came back as AdamW with no weight decay)."""
+    policy = make_policy(optimizer_class=th.optim.Adam, optimizer_kwargs=dict(weight_decay=0.03, betas=(0.8, 0.9)))
+    policy.save(tmp_path / "policy.pth")
+    loaded = SeqPolicy.load(tmp_path / "policy.pth", device="cpu")
+    assert type(loaded.optimizer) is th.optim.Adam
+    assert [g["weight_decay"] for g in loaded.optimizer.param_groups] == [0.03, 0.0]  # (Linear weights only)
+    assert loaded.optimizer.param_groups[0]["betas"] == (0.8, 0.9)
+
+
 class _RunsCode:
     """An object whose unpickling would run a shell command."""
 
