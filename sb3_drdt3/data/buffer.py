@@ -446,7 +446,11 @@ class TrajectoryBuffer:
 
         The window start is uniform over all ``N`` step indices; a window starting at step ``t`` of an
         episode of length ``L`` covers steps ``[t, min(t + K, L))``. Short windows are left-padded with
-        zeros (``mask`` False), so the newest step sits at position ``K - 1``.
+        zeros (``mask`` False), so the newest step sits at position ``K - 1``. This is Decision
+        Transformer's sampling: every step is equally often a window's first step, so a loss over all
+        real positions weighs the steps alike, but the newest step (what DRDT3's diffusion loss trains
+        on, as the paper's refiner sees only the last coarse action) is never one of an episode's first
+        ``K - 1`` steps and is its last step ``K`` times as often as any other.
 
         :param batch_size: ``B``
         :param context_len: ``K``
