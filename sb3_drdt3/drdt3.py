@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import inspect
 import io
 import os
 import time
@@ -48,12 +49,26 @@ from sb3_drdt3.data import (
 from sb3_drdt3.data.checks import actions_outside
 from sb3_drdt3.fast_acting import forget_fast_actor
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
-from sb3_drdt3.serialization import atomic_target, prepare_load
+from sb3_drdt3.serialization import atomic_target, prepare_load, read_model_zip
 from sb3_drdt3.wrappers import VecRewardFeedback
 
 SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
 
 _UNSET: Any = object()  # (an argument not given)
+# Policy arguments whose default value a model records when it is built (`_policy_defaults`, saved): the head count
+# became 4 by default after models had been saved with 1.
+RECORDED_POLICY_DEFAULTS = ("n_heads",)
+
+
+def _names_parameter(cls: type, name: str) -> bool:
+    """Whether ``cls.__init__`` takes ``name`` by that name (not only through ``**kwargs``)."""
+    try:
+        parameter = inspect.signature(cls.__init__).parameters.get(name)
+    except (TypeError, ValueError):
+        return False
+    return parameter is not None and parameter.kind in (parameter.POSITIONAL_OR_KEYWORD, parameter.KEYWORD_ONLY)
+
+
 # True while SB3's `load` moves a zip's weights in: the zip's own target-return flags are in force then.
 _LOADING: contextvars.ContextVar[bool] = contextvars.ContextVar("sb3_drdt3_loading", default=False)
 
@@ -290,6 +305,8 @@ class DRDT3(BaseAlgorithm):
         policy_kwargs = dict(self.policy_kwargs)  # (the stored kwargs keep `optimizer_kwargs` for rebuilds and zips)
         optimizer_kwargs = dict(policy_kwargs.pop("optimizer_kwargs", None) or {})
         optimizer_kwargs.setdefault("weight_decay", self.weight_decay)
+        built_with = {name: value for name, value in (self.__dict__.get("_policy_defaults") or {}).items()
+                      if name not in policy_kwargs and _names_parameter(self.policy_class, name)}
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space,
             self.action_space,
@@ -300,10 +317,13 @@ class DRDT3(BaseAlgorithm):
             return_scale=self.return_scale,
             optimizer_kwargs=optimizer_kwargs,
             **policy_kwargs,
+            **built_with,
         )
         self.policy = self.policy.to(self.device)
-        if hasattr(self.policy, "n_heads"):  # saved with the model: a later default cannot change a loaded network
-            self.policy_kwargs.setdefault("n_heads", self.policy.n_heads)
+        # The values the network took from the policy's defaults, saved with the model (outside `policy_kwargs`,
+        # which stay the user's): a later change of a default cannot change a loaded network.
+        self._policy_defaults = {name: getattr(self.policy, name) for name in RECORDED_POLICY_DEFAULTS
+                                 if name not in self.policy_kwargs and _names_parameter(self.policy_class, name)}
         if self.compile:
             self.policy.compile()  # acting too: predict goes through the policy's __call__ (compiled per n_envs)
 
@@ -724,8 +744,14 @@ class DRDT3(BaseAlgorithm):
         yet (before the first ``learn`` or ``setup_dataset``) still has a guessed timestep table; it is
         first rebuilt at the incoming weights' size, so weights move into a fresh model built with the same
         arguments."""
-        params = (load_path_or_dict if isinstance(load_path_or_dict, dict)
-                  else load_from_zip_file(load_path_or_dict, device=device, load_data=False)[1])
+        flags = None  # the source's target-return flags: a zip saves them; weights alone (a dict) do not
+        if isinstance(load_path_or_dict, dict):
+            params = load_path_or_dict
+        else:
+            raw, data = read_model_zip(load_path_or_dict)
+            params = load_from_zip_file(io.BytesIO(raw), device=device, load_data=False)[1]
+            rule = data.get("_target_return_rule", True)
+            flags = (rule, data.get("_target_return_applied", not rule))
         policy = params.get("policy") or {}
         table = policy.get("dt3.embed_timestep.weight")
         if table is None or not self._timestep_table_is_a_guess() or table.shape[0] == self.policy.max_timestep:
@@ -738,14 +764,16 @@ class DRDT3(BaseAlgorithm):
             except Exception:
                 self.policy, self.policy_kwargs["max_timestep"] = old_policy, old_size  # (the model as it was)
                 raise
-        # The target return lives in the weights: weights of a model that had one (trained on data, or given
-        # a target) bring it, as chosen, so that `target_return`, `evaluate` and a later `learn` keep it.
-        stats, target = policy.get("stats_initialized"), policy.get("target_return")
+        # The target return lives in the weights: they bring whether it was chosen (or set by the paper's rule,
+        # which then re-applies to other data), so that `target_return`, `evaluate` and a later `learn` agree
+        # with what predict starts from. Weights alone (`get_parameters()`): a nonzero target counts as
+        # chosen, zero as none (what a model without a target holds).
+        target = policy.get("target_return")
         if _LOADING.get() or target is None:
-            return  # (`load`: the zip's own flags say whether its target was chosen)
-        if (stats is not None and bool(stats)) or float(target) != 0.0:
-            self._target_return_rule = False
-            self._target_return_applied = True
+            return  # (`load`: the zip's own flags are in force)
+        if flags is None:
+            flags = (False, True) if float(target) != 0.0 else (True, False)
+        self._target_return_rule, self._target_return_applied = flags
 
     def _excluded_save_params(self) -> list[str]:
         # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)

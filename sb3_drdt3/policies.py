@@ -197,14 +197,17 @@ class SeqPolicy(BasePolicy):
             optimizer.register_step_post_hook(self._weights_stepped)
 
     @classmethod
-    def load(cls, path: str | Any, device: th.device | str = "auto") -> SeqPolicy:  # type: ignore[override]
+    def load(cls, path: str | Any, device: th.device | str = "auto", trusted: bool = False) -> SeqPolicy:  # type: ignore[override]
         """SB3's ``BasePolicy.load`` (a file written by ``policy.save(path)``), safe: the file is read
         with the allow-list of :mod:`sb3_drdt3.serialization` instead of ``torch.load(weights_only=False)``.
 
+        :param trusted: read it as SB3 does (``torch.load(weights_only=False)``: any type, arbitrary code may
+            run), for a file whose origin you trust.
         :raises UnsafeModelError: the file asks for a type outside the allow-list (it could run code).
         """
         device = get_device(device)
-        saved = load_policy_file(path, map_location=device)
+        saved = (th.load(path, map_location=device, weights_only=False) if trusted
+                 else load_policy_file(path, map_location=device))
         model = cls(**saved["data"])
         model.load_state_dict(saved["state_dict"])
         return model.to(device)

@@ -56,6 +56,7 @@ __all__ = [
     "load_zoo_yaml",
     "model_zip_path",
     "prepare_load",
+    "read_model_zip",
     "safe_loads",
     "safe_yaml",
     "zoo_config_loader",
@@ -150,8 +151,9 @@ def _allowed_class(module: str, name: str) -> type | None:
 
     A class in a module that is not imported yet is only imported when the module belongs to a
     package that is safe to import (gymnasium's spaces, torch.optim); a subclass of
-    :class:`~sb3_drdt3.policies.SeqPolicy` defined elsewhere (a user's policy) must be imported
-    by the user before loading (this package's own modules are: some of them run a command line).
+    :class:`~sb3_drdt3.policies.SeqPolicy` or of torch's ``Optimizer`` defined elsewhere (a user's policy
+    or optimizer) must be imported by the user before loading (this package's own modules are: some of
+    them run a command line).
     """
     safe_to_import = _within(module, (*_SPACE_MODULES, *_OPTIMIZER_MODULES))
     if module not in sys.modules:
@@ -175,11 +177,10 @@ def _allowed_class(module: str, name: str) -> type | None:
         return obj
     if issubclass(obj, SeqPolicy):
         return obj
-    if _within(module, _OPTIMIZER_MODULES):
-        import torch
+    import torch
 
-        if issubclass(obj, torch.optim.Optimizer):
-            return obj
+    if issubclass(obj, torch.optim.Optimizer):  # (torch.optim's, or a user's in a module already imported)
+        return obj
     return None
 
 
@@ -224,6 +225,7 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
         self.what = what
         self.key = key
 
+    trusted_call = "DRDT3.load(path, trusted=True)"  # (what an error suggests for a file the user trusts)
     dispatch = dict(pickle._Unpickler.dispatch)  # the opcodes, BUILD replaced below
 
     def load_build(self) -> None:
@@ -238,7 +240,7 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
                 "DRDT3's files only do for arrays, dtypes, random generators, spaces, schedules and "
                 "OrderedDicts; it could leave the object (or, for a class, every one of its uses) in a state "
                 "its code does not expect. If you trust the file's origin, load it with "
-                f"`DRDT3.load(path, trusted=True)`; or {self._replace_hint()}."
+                f"`{self.trusted_call}`; or {self._replace_hint()}."
             )
         pickle._Unpickler.load_build(self)
 
@@ -262,9 +264,9 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
             f"Refusing to load {self.what}: it asks for `{module}.{name}`, which is not among the "
             "types DRDT3 saves (gymnasium spaces, SB3 schedules, numpy arrays and generators, "
             "SeqPolicy classes), and unpickling it could run arbitrary code. If you trust the file's "
-            f"origin, load it with `DRDT3.load(path, trusted=True)`; or {replace} (a schedule function "
-            "saved as learning_rate: custom_objects={'learning_rate': 1e-4}). A SeqPolicy subclass of your "
-            "own is allowed once its module is imported."
+            f"origin, load it with `{self.trusted_call}`; or {replace} (a schedule function "
+            "saved as learning_rate: custom_objects={'learning_rate': 1e-4}). A SeqPolicy or optimizer "
+            "subclass of your own is allowed once its module is imported."
         )
 
 
@@ -305,6 +307,8 @@ def _dummy_schedule_getattr(obj: Any, name: str) -> Any:
 
 class _PolicyFileUnpickler(SafeUnpickler):
     """:class:`SafeUnpickler` plus what ``BasePolicy.save`` adds: tensors and the dummy schedule."""
+
+    trusted_call = "SeqPolicy.load(path, trusted=True)"
 
     def find_class(self, module: str, name: str) -> Any:
         module = {"__builtin__": "builtins"}.get(module, module)  # torch.save writes protocol 2
@@ -497,9 +501,9 @@ def prepare_load(
     :param custom_objects: SB3's replacements for ``data`` entries (those are not decoded).
     :param trusted: skip the allow-list: SB3 unpickles the entries itself (arbitrary code may run).
     :return: the file's bytes (to hand to SB3's ``load``), the ``custom_objects`` to pass it (the user's,
-        plus every pickled entry already decoded by :class:`SafeUnpickler`, plus ``policy_kwargs`` with the
-        head count where an older zip lacks it), and the attributes an older zip lacks with the values its
-        model was trained with (:data:`LEGACY_DEFAULTS`; for SB3's ``load`` kwargs, which set attributes).
+        plus every pickled entry already decoded by :class:`SafeUnpickler`), and the attributes an older zip
+        lacks with the values its model was built and trained with (:func:`_missing_attributes`; for SB3's
+        ``load`` kwargs, which set attributes).
     :raises FileNotFoundError: no such file.
     :raises ModelFileError: a truncated or corrupt file, or one that is not a model zip.
     :raises UnsafeModelError: an entry needs a type outside the allow-list (and not ``trusted``).
@@ -508,11 +512,8 @@ def prepare_load(
         raise TypeError(f"custom_objects must be a dict or None, got {type(custom_objects).__name__}.")
     raw, name = _read_source(path)
     data = _read_data(raw, name)
-    user = custom_objects or {}
     if trusted:
-        stored = data.get("policy_kwargs")
-        entries = _policy_kwargs_entry(raw, data, _UNREAD if _pickled(stored) else stored, skip=user)
-        return io.BytesIO(raw), ({**entries, **user} if entries else custom_objects), _missing_attributes(data)
+        return io.BytesIO(raw), custom_objects, _missing_attributes(raw, data, _trusted_policy_kwargs(data))
     decoded: dict[str, Any] = dict(custom_objects or {})
     if "learning_rate" in decoded:
         # `lr_schedule` is rebuilt from `learning_rate` when the model is set up: a replaced learning rate
@@ -532,8 +533,20 @@ def prepare_load(
             raise
         except Exception as error:  # noqa: BLE001 - any failure of a damaged pickle
             raise _corrupt(name, f"entry {key!r} cannot be unpickled ({type(error).__name__}: {error})") from error
-    stored = decoded.get("policy_kwargs") if _pickled(data.get("policy_kwargs")) else data.get("policy_kwargs")
-    return io.BytesIO(raw), {**decoded, **_policy_kwargs_entry(raw, data, stored, skip=user)}, _missing_attributes(data)
+    stored = data.get("policy_kwargs")
+    policy_kwargs = decoded.get("policy_kwargs") if _pickled(stored) or "policy_kwargs" in (custom_objects or {}) else stored
+    return io.BytesIO(raw), decoded, _missing_attributes(raw, data, policy_kwargs)
+
+
+def read_model_zip(path: str | os.PathLike | io.BufferedIOBase) -> tuple[bytes, dict[str, Any]]:
+    """A model zip's bytes and its ``data`` member as JSON (pickled entries still encoded), checked as
+    :func:`prepare_load` checks them.
+
+    :raises FileNotFoundError: no such file.
+    :raises ModelFileError: a truncated or corrupt file, or one that is not a model zip.
+    """
+    raw, name = _read_source(path)
+    return raw, _read_data(raw, name)
 
 
 # Attributes a zip saved before they existed lacks, with the behaviour such a model was trained with. SB3's `load`
@@ -543,33 +556,40 @@ def prepare_load(
 LEGACY_DEFAULTS: dict[str, Any] = {
     "dt3_loss_reduction": "mean", "refiner_stop_gradient": False, "precision": "fp32", "compile": False,
 }
-# The policy's head count became 4 by default (from 1) after `dt3_loss_reduction` existed; since then every zip
-# records it. A zip without it: the TTT state's shape says it (`W0`: (heads, d, d)), else the era does.
 _TTT_STATE = "dt3.blocks.0.ttt.W0"
-_UNREAD = object()  # a pickled `policy_kwargs` not decoded here (trusted loads): left to SB3 as saved
 
 
-def _missing_attributes(data: dict[str, Any]) -> dict[str, Any]:
-    """The :data:`LEGACY_DEFAULTS` entries the zip's ``data`` lacks."""
-    return {key: value for key, value in LEGACY_DEFAULTS.items() if key not in data}
+def _missing_attributes(raw: bytes, data: dict[str, Any], policy_kwargs: Any) -> dict[str, Any]:
+    """The attributes the zip's ``data`` lacks (:data:`LEGACY_DEFAULTS`), and ``_policy_defaults`` (the head
+    count the network was built with) for a zip saved before models recorded it.
 
+    The policy's default head count was 1 until zips began to save ``_target_return_applied`` (3 minutes
+    later it was 4); a zip without a recorded count takes it from the TTT state's shape (``W0``: ``(heads,
+    d, d)``), else (GPT, Mamba) from that marker. (A model saved before its first data, without that flag
+    after the change, is read as 1 head: its weights were untrained.)
 
-def _policy_kwargs_entry(raw: bytes, data: dict[str, Any], policy_kwargs: Any, skip: dict[str, Any]) -> dict[str, Any]:
-    """``{"policy_kwargs": ...}`` with the head count an older zip's network was built with, where its
-    ``policy_kwargs`` lacks it (else nothing).
-
-    :param policy_kwargs: the zip's ``policy_kwargs`` (decoded), or ``_UNREAD``.
-    :param skip: entries the user replaces (their ``custom_objects``): left alone.
+    :param policy_kwargs: the zip's ``policy_kwargs`` (decoded), or None where it cannot be read.
     """
-    if "policy_kwargs" in skip or not isinstance(policy_kwargs, (dict, type(None))):
-        return {}
-    policy_kwargs = dict(policy_kwargs or {})
-    if "n_heads" in policy_kwargs:
-        return {}
+    out = {key: value for key, value in LEGACY_DEFAULTS.items() if key not in data}
+    if "_policy_defaults" in data:
+        return out
+    policy_kwargs = policy_kwargs if isinstance(policy_kwargs, dict) else {}
     heads = None if "ttt_n_heads" in policy_kwargs else _ttt_heads(raw)
     if heads is None:
-        heads = 4 if "dt3_loss_reduction" in data else 1
-    return {"policy_kwargs": {**policy_kwargs, "n_heads": heads}}
+        heads = 4 if "_target_return_applied" in data else 1
+    out["_policy_defaults"] = {"n_heads": heads}
+    return out
+
+
+def _trusted_policy_kwargs(data: dict[str, Any]) -> Any:
+    """The zip's ``policy_kwargs`` for a trusted load (a pickled entry unpickled as SB3 would), or None."""
+    stored = data.get("policy_kwargs")
+    if not _pickled(stored):
+        return stored
+    try:
+        return pickle.loads(base64.b64decode(str(stored[":serialized:"]).encode()))
+    except Exception:  # noqa: BLE001 - SB3's own load reports a damaged entry
+        return None
 
 
 def _pickled(entry: Any) -> bool:

@@ -15,6 +15,7 @@ from toys import TINY, ToyEnv, toy_episodes
 
 from sb3_drdt3 import DRDT3, DT, DT3
 from sb3_drdt3.data import DatasetError, TrajectoryBuffer
+from sb3_drdt3.policies import MlpSeqPolicy
 
 
 def make(cls=DRDT3, **kwargs) -> DRDT3:
@@ -164,11 +165,30 @@ def _strip_zip(path: Path, out: Path, entries: tuple[str, ...] = (), policy_kwar
 
 
 def test_new_zips_record_the_head_count(tmp_path: Path):
-    """A later change of the default head count cannot change a saved network: every zip says its count."""
+    """A later change of the default head count cannot change a saved network: every zip says its count,
+    outside the user's policy_kwargs (which load(policy_kwargs=...) must still match)."""
     model = make(DT, policy_kwargs={"embed_dim": 16, "dropout": 0.0})  # n_heads left to the default
     model.save(tmp_path / "m.zip")
-    stored = json.loads(zipfile.ZipFile(tmp_path / "m.zip").read("data"))["policy_kwargs"]
-    assert stored["n_heads"] == model.policy.n_heads == 4
+    data = json.loads(zipfile.ZipFile(tmp_path / "m.zip").read("data"))
+    assert data["_policy_defaults"] == {"n_heads": model.policy.n_heads} and model.policy.n_heads == 4
+    assert "n_heads" not in data["policy_kwargs"]
+    assert DT.load(tmp_path / "m.zip", env=ToyEnv(), policy_kwargs=model.policy_kwargs).policy.n_heads == 4
+
+
+class TwoHeadPolicy(MlpSeqPolicy):
+    """A user's policy that fixes the head count itself (its __init__ does not take n_heads)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, n_heads=2, **kwargs)
+
+
+def test_a_policy_that_sets_its_own_head_count_rebuilds_and_loads(tmp_path: Path):
+    model = DRDT3(TwoHeadPolicy, ToyEnv(), dataset=toy_episodes(), batch_size=8, context_len=3, warmup_steps=1,
+                  seed=0, return_scale=10.0, policy_kwargs={"embed_dim": 16, "dropout": 0.0})
+    model.learn(2, log_interval=None)  # (the first learn rebuilds the policy at the data's timestep table)
+    model.save(tmp_path / "m.zip")
+    loaded = DRDT3.load(tmp_path / "m.zip", env=ToyEnv())
+    assert loaded.policy.n_heads == 2 and type(loaded.policy) is TwoHeadPolicy
 
 
 @pytest.mark.parametrize("cls", [DRDT3, DT])
@@ -179,48 +199,66 @@ def test_zips_from_before_the_head_count_and_reduction_load_as_trained(tmp_path:
     model = make(cls, policy_kwargs={"embed_dim": 16, "n_heads": 1, "dropout": 0.0}, dt3_loss_reduction="mean")
     model.learn(3, log_interval=None)
     model.save(tmp_path / "new.zip")
-    _strip_zip(tmp_path / "new.zip", tmp_path / "old.zip", entries=("dt3_loss_reduction",), policy_kwargs=("n_heads",))
-    old = cls.load(tmp_path / "old.zip", env=ToyEnv(), dataset=toy_episodes())
-    assert old.policy.n_heads == 1 and old.dt3_loss_reduction == "mean"
-    obs = ToyEnv().reset(seed=0)[0]
-    np.testing.assert_allclose(old.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
-                               atol=1e-6)
-    batch = model.policy.batch_to_tensors(model._buffer.sample(8, 3, rng=np.random.default_rng(1)))
-    expected = model.compute_losses(*batch)["dt3_loss"].item()
-    assert old.compute_losses(*batch)["dt3_loss"].item() == pytest.approx(expected, rel=1e-5)
+    _strip_zip(tmp_path / "new.zip", tmp_path / "old.zip", policy_kwargs=("n_heads",),
+               entries=("dt3_loss_reduction", "_policy_defaults", "_target_return_applied"))
+    for trusted in (False, True):
+        old = cls.load(tmp_path / "old.zip", env=ToyEnv(), dataset=toy_episodes(), trusted=trusted)
+        assert old.policy.n_heads == 1 and old.dt3_loss_reduction == "mean"
+        obs = ToyEnv().reset(seed=0)[0]
+        np.testing.assert_allclose(old.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
+                                   atol=1e-6)
+        batch = model.policy.batch_to_tensors(model._buffer.sample(8, 3, rng=np.random.default_rng(1)))
+        expected = model.compute_losses(*batch)["dt3_loss"].item()
+        assert old.compute_losses(*batch)["dt3_loss"].item() == pytest.approx(expected, rel=1e-5)
 
 
 def test_zip_without_a_head_count_takes_it_from_the_ttt_state(tmp_path: Path):
-    """A zip of the era after the default became 4 but before zips recorded it: TTT's state says the count."""
+    """A zip of the era after the default became 4 but before zips recorded it: TTT's state says the count
+    (2 here, where the era alone would say 4); a load kwarg or the user's policy_kwargs replacement wins."""
     model = make(DT3, policy_kwargs={"embed_dim": 16, "n_heads": 2, "dropout": 0.0})
     model.learn(2, log_interval=None)
     model.save(tmp_path / "new.zip")
-    _strip_zip(tmp_path / "new.zip", tmp_path / "old.zip", policy_kwargs=("n_heads",))
+    _strip_zip(tmp_path / "new.zip", tmp_path / "old.zip", policy_kwargs=("n_heads",), entries=("_policy_defaults",))
     old = DT3.load(tmp_path / "old.zip", env=ToyEnv())
     assert old.policy.n_heads == 2 and old.dt3_loss_reduction == "sum"
     obs = ToyEnv().reset(seed=0)[0]
     np.testing.assert_array_equal(old.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
-    # the user's own policy_kwargs replacement wins (theirs to get right)
-    forced = DT3.load(tmp_path / "new.zip", env=ToyEnv(),
-                      custom_objects={"policy_kwargs": {"embed_dim": 16, "n_heads": 2, "dropout": 0.0}})
-    assert forced.policy.n_heads == 2
+    assert DT3.load(tmp_path / "old.zip", env=ToyEnv(), dt3_loss_reduction="mean").dt3_loss_reduction == "mean"
 
 
 def test_set_parameters_brings_the_target_return(tmp_path: Path):
     """Weights moved into a fresh model (``set_parameters``) bring the target the trained model acts on:
     ``target_return`` reports it, ``evaluate`` runs and a later ``learn`` keeps it (SB3 users copy weights
-    this way)."""
+    this way). From a zip they also bring whether it was chosen or the paper's rule's (which then applies to
+    the new model's data), and a source without a target leaves none."""
     trained = make(target_return=12.5)
     trained.learn(2, log_interval=None)
+    trained.save(tmp_path / "m.zip")
     for source in (trained.get_parameters(), tmp_path / "m.zip"):
-        trained.save(tmp_path / "m.zip")
         fresh = make()
-        assert fresh.target_return is None or fresh.target_return != 12.5
         fresh.set_parameters(source)
         assert fresh.target_return == pytest.approx(12.5)
         fresh.learn(1, log_interval=None)
         assert fresh.target_return == pytest.approx(12.5)
         assert float(fresh.policy.target_return) == pytest.approx(12.5)
+    best = max(float(np.sum(ep["rewards"])) for ep in toy_episodes())
+    by_rule = make()  # the paper's rule (target_return=None)
+    by_rule.learn(2, log_interval=None)
+    by_rule.save(tmp_path / "rule.zip")
+    half = [{**ep, "rewards": ep["rewards"] / 2} for ep in toy_episodes()]
+    fresh = make(dataset=half)
+    fresh.set_parameters(tmp_path / "rule.zip")
+    fresh.learn(1, log_interval=None)
+    assert fresh.target_return == pytest.approx(best / 2, rel=1e-6)  # the rule, on this model's data
+    cleared = make(target_return=3.0)
+    cleared.target_return = None  # no target (before any data)
+    cleared.save(tmp_path / "none.zip")
+    for source in (cleared.get_parameters(), tmp_path / "none.zip"):
+        fresh = make()
+        fresh.set_parameters(source)
+        assert fresh.target_return is None
+        fresh.setup_dataset()
+        assert fresh.target_return == pytest.approx(best, rel=1e-6)
 
 
 def test_target_return_none_leaves_no_stale_target():

@@ -53,6 +53,17 @@ def test_policy_file_keeps_the_optimizer(tmp_path: Path) -> None:
     assert loaded.optimizer.param_groups[0]["betas"] == (0.8, 0.9)
 
 
+class MyAdamW(th.optim.AdamW):
+    """A user's optimizer class: allowed by the safe load once its module is imported (as a user's policy)."""
+
+
+def test_policy_file_with_a_users_optimizer_loads(tmp_path: Path) -> None:
+    policy = make_policy(optimizer_class=MyAdamW)
+    policy.save(tmp_path / "policy.pth")
+    assert type(SeqPolicy.load(tmp_path / "policy.pth", device="cpu").optimizer) is MyAdamW
+    assert type(SeqPolicy.load(tmp_path / "policy.pth", device="cpu", trusted=True).optimizer) is MyAdamW
+
+
 class _RunsCode:
     """An object whose unpickling would run a shell command."""
 
