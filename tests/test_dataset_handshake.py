@@ -114,20 +114,29 @@ def test_load_with_target_none_applies_the_rule_at_once(tmp_path: Path):
         DRDT3.load(tmp_path / "m.zip", env=ToyEnv(), target_return=None)
 
 
-def _as_old_zip(path: Path, out: Path, target_return: float | None) -> None:
-    """Rewrite a zip's data as models saved before setup_dataset / refiner_type wrote it."""
+def _rewrite_zip(path: Path, out: Path, edit) -> None:
+    """Write ``path`` to ``out`` with its ``data`` member changed in place by ``edit(data)``."""
     with zipfile.ZipFile(path) as src:
         members = {name: src.read(name) for name in src.namelist()}
     data = json.loads(members["data"])
-    data["refiner"] = data.pop("refiner_type")
-    data.pop("_target_return_rule")
-    data["target_return"] = target_return
+    edit(data)
     members["data"] = json.dumps(data).encode()
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as dst:
         for name, content in members.items():
             dst.writestr(name, content)
     out.write_bytes(buf.getvalue())
+
+
+def _as_old_zip(path: Path, out: Path, target_return: float | None) -> None:
+    """Rewrite a zip's data as models saved before setup_dataset / refiner_type wrote it."""
+
+    def edit(data: dict) -> None:
+        data["refiner"] = data.pop("refiner_type")
+        data.pop("_target_return_rule")
+        data["target_return"] = target_return
+
+    _rewrite_zip(path, out, edit)
 
 
 def test_zips_saved_before_the_renames_still_load(tmp_path: Path):
@@ -149,19 +158,14 @@ def test_zips_saved_before_the_renames_still_load(tmp_path: Path):
 def _strip_zip(path: Path, out: Path, entries: tuple[str, ...] = (), policy_kwargs: tuple[str, ...] = ()) -> None:
     """Write ``path`` to ``out`` without the ``data`` entries ``entries`` and the ``policy_kwargs`` keys
     ``policy_kwargs``: a zip saved before those existed (or were recorded)."""
-    with zipfile.ZipFile(path) as src:
-        members = {name: src.read(name) for name in src.namelist()}
-    data = json.loads(members["data"])
-    for name in entries:
-        data.pop(name)
-    for name in policy_kwargs:
-        data["policy_kwargs"].pop(name)
-    members["data"] = json.dumps(data).encode()
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as dst:
-        for name, content in members.items():
-            dst.writestr(name, content)
-    out.write_bytes(buf.getvalue())
+
+    def edit(data: dict) -> None:
+        for name in entries:
+            data.pop(name)
+        for name in policy_kwargs:
+            data["policy_kwargs"].pop(name)
+
+    _rewrite_zip(path, out, edit)
 
 
 def test_new_zips_record_the_head_count(tmp_path: Path):
