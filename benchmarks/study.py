@@ -106,6 +106,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
                         {"block_mlp": True}),
     # drdt3_mlp_l2_sg's sequence model trained alone (DT3, block + MLP, DT's MSE)
     "dt3_mlp_l2": ("DT3", {"dt3_loss": "l2", "dt3_loss_reduction": "mean"}, {"block_mlp": True}),
+    # the paper's recipe with end-aligned windows: every step equally often the diffusion loss's target (DT's
+    # start-aligned windows never make an episode's first K-1 steps one and its last K times as often)
+    "drdt3_end": ("DRDT3", {"window_sampling": "end"}, {}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -121,6 +124,7 @@ LABELS = {
     "bc": "BC (MLP)", "d3rlpy_dt": "DT (d3rlpy 2.8.1)", "d3rlpy_iql": "IQL (d3rlpy 2.8.1)",
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
+    "drdt3_end": "DRDT3, end-aligned windows",
 }
 
 _HM, _HMR, _HME = "hopper-medium", "hopper-medium-replay", "hopper-medium-expert"
@@ -183,6 +187,9 @@ GRIDS: dict[str, dict] = {
         *[(a, ds, 3) for ds in (_HM, _HMR) for a in ("dt", "drdt3", "dt3")],
         *[("drdt3_stopgrad", _HM, s) for s in (1, 2)],
         *[(a, _HM, 0) for a in ("drdt3_hidden", "drdt3_fp32")],
+        # session 14: end-aligned training windows (window_sampling="end"), on medium-replay first (many short
+        # episodes, where the start-aligned bias is largest: 1445 episodes of 110 steps on average)
+        *[("drdt3_end", _HMR, s) for s in (0, 1, 2)],
     ]),
 }
 

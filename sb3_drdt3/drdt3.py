@@ -142,6 +142,11 @@ class DRDT3(BaseAlgorithm):
     :param refiner_stop_gradient: detach the coarse action the refiner is conditioned on, so that
         the diffusion loss trains the refiner only and the sequence model learns from ``L_dt3`` alone
         (not in the paper: a measured option, see ``benchmarks/README.md``).
+    :param window_sampling: which end of each training window is drawn uniformly over the dataset's
+        steps (:meth:`TrajectoryBuffer.sample`): ``"start"`` (Decision Transformer's sampling; the
+        diffusion loss, which trains on the newest step only, then never sees an episode's first
+        ``K - 1`` steps and sees its last one ``K`` times as often) or ``"end"`` (every step equally
+        often the newest, short windows at episode starts as when acting; not in the paper, unmeasured).
     :param precision: ``"fp32"`` or ``"bf16"``: run the training forward in bfloat16 autocast (AMX on
         recent Intel CPUs, tensor cores on CUDA). Master weights, optimizer state, the diffusion
         noise and the losses stay fp32. Falls back to fp32 with a warning where bf16 is unsupported.
@@ -189,6 +194,7 @@ class DRDT3(BaseAlgorithm):
         dt3_loss: str | None = "l1",
         dt3_loss_reduction: str = "sum",
         refiner_stop_gradient: bool = False,
+        window_sampling: str = "start",
         precision: str = "fp32",
         compile: bool = False,
         refiner_type: str | None = "diffusion",
@@ -220,6 +226,8 @@ class DRDT3(BaseAlgorithm):
             raise ValueError(f"dt3_loss_reduction must be 'sum' (the paper) or 'mean', got {dt3_loss_reduction!r}.")
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}.")
+        if window_sampling not in ("start", "end"):
+            raise ValueError(f"window_sampling must be 'start' (Decision Transformer's) or 'end', got {window_sampling!r}.")
         if refiner_type is None and dt3_loss is None:
             raise ValueError("Without a refiner the DT3 loss is the only loss: set dt3_loss='l1' or 'l2'.")
         if refiner_stop_gradient and dt3_loss is None:
@@ -266,6 +274,7 @@ class DRDT3(BaseAlgorithm):
         self.dt3_loss = dt3_loss
         self.dt3_loss_reduction = dt3_loss_reduction
         self.refiner_stop_gradient = refiner_stop_gradient
+        self.window_sampling = window_sampling
         self.precision = precision
         self.compile = compile
         self.refiner_type = refiner_type
@@ -602,7 +611,8 @@ class DRDT3(BaseAlgorithm):
 
         They are turned into floats only when logged, so the step never waits for the device.
         """
-        batch = buffer.sample(self.batch_size, self.context_len, rng=self._rng)
+        batch = buffer.sample(self.batch_size, self.context_len, rng=self._rng,
+                              align=self.window_sampling)
         # Dropout and diffusion noise draw from torch's RNG seeded from the model's own generator
         # (saved with the model), so a run depends only on its seed, even across save/load.
         step_seed = int(self._rng.integers(2**62))

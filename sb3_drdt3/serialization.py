@@ -552,9 +552,10 @@ def read_model_zip(path: str | os.PathLike | io.BufferedIOBase) -> tuple[bytes, 
 # Attributes a zip saved before they existed lacks, with the behaviour such a model was trained with. SB3's `load`
 # builds the model with `__init__`'s defaults and then sets the zip's entries, so a missing entry would silently
 # take today's default: `DRDT3.load` hands these to it as attributes to set. (0.1 before `dt3_loss_reduction`
-# existed reduced the DT3 loss by the mean over action dimensions; the other three equal today's defaults.)
+# existed reduced the DT3 loss by the mean over action dimensions; the others equal today's defaults.)
 LEGACY_DEFAULTS: dict[str, Any] = {
     "dt3_loss_reduction": "mean", "refiner_stop_gradient": False, "precision": "fp32", "compile": False,
+    "window_sampling": "start",
 }
 _TTT_STATE = "dt3.blocks.0.ttt.W0"
 

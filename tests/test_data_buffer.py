@@ -153,6 +153,47 @@ def test_window_starts_uniform_over_steps(data, buffer):
     assert float(((biased_counts - expected) ** 2 / expected).sum()) > threshold
 
 
+@pytest.mark.parametrize("context_len", [1, 6, 20])
+def test_end_aligned_windows_are_real_left_padded_slices(data, buffer, context_len):
+    """align="end": the newest position holds the drawn step, the window the K steps up to it in its episode."""
+    episodes = split_episodes(data)
+    batch = buffer.sample(1500, context_len, rng=np.random.default_rng(context_len), align="end")
+    where = {episode["observations"][t].tobytes(): (e, t)
+             for e, episode in enumerate(episodes) for t in range(len(episode["rewards"]))}
+    rtgs = [brute_rtg(episode["rewards"]) for episode in episodes]
+    k = context_len
+    for i in range(1500):
+        n_real = int(batch.mask[i].sum())
+        pad = k - n_real
+        assert not batch.mask[i, :pad].any() and batch.mask[i, pad:].all()
+        for array in (batch.states, batch.actions, batch.returns_to_go, batch.timesteps):
+            assert not np.any(array[i, :pad])
+        e, t = where[batch.states[i, -1].tobytes()]  # the newest step
+        episode = episodes[e]
+        assert n_real == min(k, t + 1)
+        first = t + 1 - n_real
+        np.testing.assert_array_equal(batch.states[i, pad:], episode["observations"][first : t + 1])
+        np.testing.assert_array_equal(batch.actions[i, pad:], episode["actions"][first : t + 1])
+        np.testing.assert_array_equal(batch.timesteps[i, pad:], np.arange(first, t + 1))
+        np.testing.assert_allclose(batch.returns_to_go[i, pad:], rtgs[e][first : t + 1], rtol=1e-5, atol=1e-4)
+
+
+def test_end_aligned_newest_step_uniform_over_steps(data, buffer):
+    """align="end" draws every step equally often as the newest one (what DRDT3's diffusion loss trains on);
+    DT's start-aligned windows fail the same test (an episode's first K-1 steps never, its last K times)."""
+    n_samples, k = 300_000, 6
+    expected = n_samples / buffer.n_steps
+    threshold = wilson_hilferty_quantile(buffer.n_steps - 1, 4.75)  # (as in the start test above)
+
+    def statistic(align: str) -> float:
+        batch = buffer.sample(n_samples, k, rng=np.random.default_rng(7), align=align)
+        counts = np.bincount(batch.states[:, -1, 0].astype(np.int64), minlength=buffer.n_steps)  # column 0: step
+        return float(((counts - expected) ** 2 / expected).sum())
+
+    assert statistic("end") < threshold
+    assert statistic("start") > threshold
+
+
 def test_seeding(data):
     a = load_trajectories(data, seed=3)
     b = load_trajectories(data, seed=3)
@@ -167,6 +208,8 @@ def test_seeding(data):
 
 
 def test_sample_argument_errors(buffer):
+    with pytest.raises(DatasetError, match="align must be 'start' or 'end'"):
+        buffer.sample(4, 3, align="middle")
     for bad in (0, -1, 2.5, True):
         with pytest.raises(DatasetError, match="context_len must be a positive int"):
             buffer.sample(4, bad)

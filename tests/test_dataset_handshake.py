@@ -204,10 +204,10 @@ def test_zips_from_before_the_head_count_and_reduction_load_as_trained(tmp_path:
     model.learn(3, log_interval=None)
     model.save(tmp_path / "new.zip")
     _strip_zip(tmp_path / "new.zip", tmp_path / "old.zip", policy_kwargs=("n_heads",),
-               entries=("dt3_loss_reduction", "_policy_defaults", "_target_return_applied"))
+               entries=("dt3_loss_reduction", "_policy_defaults", "_target_return_applied", "window_sampling"))
     for trusted in (False, True):
         old = cls.load(tmp_path / "old.zip", env=ToyEnv(), dataset=toy_episodes(), trusted=trusted)
-        assert old.policy.n_heads == 1 and old.dt3_loss_reduction == "mean"
+        assert old.policy.n_heads == 1 and old.dt3_loss_reduction == "mean" and old.window_sampling == "start"
         obs = ToyEnv().reset(seed=0)[0]
         np.testing.assert_allclose(old.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0],
                                    atol=1e-6)
@@ -263,6 +263,22 @@ def test_set_parameters_brings_the_target_return(tmp_path: Path):
         assert fresh.target_return is None
         fresh.setup_dataset()
         assert fresh.target_return == pytest.approx(best, rel=1e-6)
+
+
+def test_window_sampling_option(tmp_path: Path):
+    """window_sampling="end" reaches the training windows (the same draws as align="end") and the zip; a
+    wrong value is refused with the choices."""
+    model = make(window_sampling="end")
+    model.setup_dataset()
+    drawn = []
+    original = model._buffer.sample
+    model._buffer.sample = lambda *a, **k: drawn.append(k.get("align")) or original(*a, **k)
+    model.learn(2, log_interval=None)
+    assert drawn == ["end", "end"]
+    model.save(tmp_path / "m.zip")
+    assert DRDT3.load(tmp_path / "m.zip", env=ToyEnv()).window_sampling == "end"
+    with pytest.raises(ValueError, match="window_sampling must be 'start'.* or 'end'"):
+        make(window_sampling="middle")
 
 
 def test_target_return_none_leaves_no_stale_target():

@@ -440,35 +440,49 @@ class TrajectoryBuffer:
         self._rng = np.random.default_rng(seed)
 
     def sample(
-        self, batch_size: int, context_len: int, rng: np.random.Generator | None = None
+        self, batch_size: int, context_len: int, rng: np.random.Generator | None = None, align: str = "start"
     ) -> TrajectoryBatch:
         """Sample ``batch_size`` windows of ``context_len`` (``K``) consecutive steps of one episode.
 
-        The window start is uniform over all ``N`` step indices; a window starting at step ``t`` of an
-        episode of length ``L`` covers steps ``[t, min(t + K, L))``. Short windows are left-padded with
-        zeros (``mask`` False), so the newest step sits at position ``K - 1``. This is Decision
-        Transformer's sampling: every step is equally often a window's first step, so a loss over all
+        ``align="start"`` (Decision Transformer's sampling): the window start is uniform over all ``N``
+        step indices; a window starting at step ``t`` of an episode of length ``L`` covers steps
+        ``[t, min(t + K, L))``. Every step is equally often a window's first step, so a loss over all
         real positions weighs the steps alike, but the newest step (what DRDT3's diffusion loss trains
         on, as the paper's refiner sees only the last coarse action) is never one of an episode's first
         ``K - 1`` steps and is its last step ``K`` times as often as any other.
 
+        ``align="end"``: the newest step is uniform over all ``N`` step indices; a window ending at step
+        ``t`` covers steps ``[max(t - K + 1, 0), t]`` of its episode, so short windows lie at episode
+        starts, as an episode's first ``K - 1`` steps look when acting.
+
+        Short windows are left-padded with zeros (``mask`` False), so the newest step sits at position
+        ``K - 1``.
+
         :param batch_size: ``B``
         :param context_len: ``K``
         :param rng: generator to draw from; None uses the buffer's own (see :meth:`seed`)
+        :param align: ``"start"`` or ``"end"``: which end of the window is drawn uniformly
         :return: a :class:`TrajectoryBatch` of raw (unnormalised) values
         """
+        if align not in ("start", "end"):
+            raise DatasetError(f"align must be 'start' or 'end', got {align!r}.")
         for name, value in (("batch_size", batch_size), ("context_len", context_len)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise DatasetError(f"{name} must be a positive int, got {value!r}.")
         rng = self._rng if rng is None else rng
         k = int(context_len)
-        starts = rng.integers(0, self.n_steps, size=int(batch_size))  # (B,)
-        lengths = np.minimum(self._step_episode_end[starts] - starts, k)  # (B,)
+        drawn = rng.integers(0, self.n_steps, size=int(batch_size))  # (B,) the window's first or newest step
+        if align == "start":
+            lengths = np.minimum(self._step_episode_end[drawn] - drawn, k)  # (B,)
+            first = drawn
+        else:
+            lengths = np.minimum(self.timesteps[drawn] + 1, k)  # (B,)
+            first = drawn - lengths + 1
         pad = k - lengths  # (B,)
         positions = np.arange(k)  # (K,)
         mask = positions[None, :] >= pad[:, None]  # (B, K)
-        index = starts[:, None] + positions[None, :] - pad[:, None]  # (B, K), < 0 only on padding
-        index = np.where(mask, index, starts[:, None])
+        index = first[:, None] + positions[None, :] - pad[:, None]  # (B, K), < 0 only on padding
+        index = np.where(mask, index, first[:, None])
         pad_mask = ~mask
 
         states = self.observations[index]  # (B, K, obs_dim)
