@@ -147,8 +147,8 @@ class DRDT3(BaseAlgorithm):
         diffusion loss, which trains on the newest step only, then never sees an episode's first
         ``K - 1`` steps and sees its last one ``K`` times as often) or ``"end"`` (every step equally
         often the newest, short windows at episode starts as when acting; not in the paper, unmeasured).
-    :param precision: ``"fp32"`` or ``"bf16"``: run the training forward in bfloat16 autocast (AMX on
-        recent Intel CPUs, tensor cores on CUDA). Master weights, optimizer state, the diffusion
+    :param precision: ``"fp32"`` or ``"bf16"``: run the training forward in bfloat16 autocast (AMX or
+        AVX512-BF16 on recent Intel and AMD CPUs, tensor cores on CUDA). Master weights, optimizer state, the diffusion
         noise and the losses stay fp32. Falls back to fp32 with a warning where bf16 is unsupported.
     :param compile: compile the training step's forward and loss with ``torch.compile`` (once per
         batch shape; the first step takes a minute or more on CPU) and the acting path (what
