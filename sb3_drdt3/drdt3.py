@@ -332,7 +332,8 @@ class DRDT3(BaseAlgorithm):
         # The values the network took from the policy's defaults, saved with the model (outside `policy_kwargs`,
         # which stay the user's): a later change of a default cannot change a loaded network.
         self._policy_defaults = {name: getattr(self.policy, name) for name in RECORDED_POLICY_DEFAULTS
-                                 if name not in self.policy_kwargs and _names_parameter(self.policy_class, name)}
+                                 if name not in self.policy_kwargs and hasattr(self.policy, name)
+                                 and _names_parameter(self.policy_class, name)}
         if self.compile:
             self.policy.compile()  # acting too: predict goes through the policy's __call__ (compiled per n_envs)
 

@@ -520,7 +520,7 @@ def prepare_load(
         # replaces the saved schedule too (which would be the saved function's wrapper).
         decoded.setdefault("lr_schedule", None)
     for key, item in data.items():
-        if key in decoded or not (isinstance(item, dict) and ":serialized:" in item):
+        if key in decoded or not _pickled(item):
             continue
         what = f"{name} entry {key!r} (saved as {item.get(':type:', 'an object')})"
         try:
