@@ -34,7 +34,8 @@ zoo keys:
   fallback, used with a printed note when the dataset is not in the local store or stores no spec.
   ``--env-kwargs`` goes on top. The dataset's reference scores are printed (they normalise scores
   through the model, see :mod:`sb3_drdt3.evaluation`); a dataset without them gets a note.
-* ``eval_maze: data | eval_spec``: which env the evaluation envs (EvalCallback, enjoy) use.
+* ``eval_maze: data | eval_spec``: which env the evaluation envs (EvalCallback, enjoy) use, read from
+  the dataset's metadata (with or without ``env_from_dataset``, which decides the training env only).
   ``data``: the env the data was collected in (for AntMaze, the data's maze layout: the one D4RL's
   and CORL's published numbers evaluate on); ``eval_spec`` (the default): the dataset's
   ``eval_env_spec`` (Minari's, for umaze D4RL's rotated "eval" maze), else the YAML's
@@ -110,7 +111,8 @@ OFFLINE_ALGOS: dict[str, type[DRDT3]] = {"drdt3": DRDT3, "dt3": DT3, "dt": DT}
 
 #: Optuna search space of ``-optimize``. A list is a categorical choice; a mapping
 #: ``{low, high, log}`` a float range. A YAML entry's ``search_space`` overrides single parameters
-#: (``null`` removes one from the search: the YAML value is used).
+#: (``null`` removes one from the search: the YAML value is used). Every value must be a number; a string
+#: that spells one (PyYAML reads ``1e-4`` as the string '1e-4') is read as that number.
 DEFAULT_SEARCH_SPACE: dict[str, Any] = {
     "learning_rate": {"low": 1e-5, "high": 1e-3, "log": True},
     "batch_size": [256, 512, 1024, 2048],
@@ -135,7 +137,47 @@ def register_envs() -> None:
     gym.register_envs(gymnasium_robotics)
 
 
+def _number(name: str, value: Any) -> float | int:
+    """A search-space value as a number. YAML 1.1 (PyYAML) reads ``1e-4`` (no dot) as the string '1e-4':
+    such strings are read as the float they spell, as in rl-zoo's own float ranges; anything else is refused."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise ValueError(f"search_space[{name!r}]: {value!r} is not a number (every searchable parameter is numeric).")
+    if isinstance(value, str):
+        try:
+            return int(value) if value.strip().lstrip("+-").isdigit() else float(value)
+        except ValueError:
+            raise ValueError(f"search_space[{name!r}]: {value!r} is not a number (every searchable parameter is numeric).") from None
+    return value
+
+
+def _check_distribution(name: str, dist: Any) -> dict[str, Any] | list[Any]:
+    """``dist`` checked and with numeric values: a non-empty list of choices or a ``{low, high, log}`` range."""
+    if isinstance(dist, Mapping):
+        extra = set(dist) - {"low", "high", "log"}
+        if "low" not in dist or "high" not in dist or extra:
+            raise ValueError(
+                f"search_space[{name!r}] = {dict(dist)!r}: a range needs exactly the keys low, high and optionally "
+                "log, e.g. {low: 1.0e-5, high: 1.0e-3, log: true}."
+            )
+        low, high = float(_number(name, dist["low"])), float(_number(name, dist["high"]))
+        log = dist.get("log", False)
+        if not isinstance(log, bool):
+            raise ValueError(f"search_space[{name!r}]: log must be true or false, got {log!r}.")
+        if not low < high or (log and low <= 0):
+            raise ValueError(
+                f"search_space[{name!r}]: needs low < high{' and low > 0 (log: true)' if log else ''}, got "
+                f"low={low}, high={high}."
+            )
+        return {"low": low, "high": high, "log": log}
+    if isinstance(dist, (list, tuple)):
+        if not dist:
+            raise ValueError(f"search_space[{name!r}] is an empty list: give at least one choice, or null to keep the YAML value.")
+        return [_number(name, value) for value in dist]
+    raise ValueError(f"search_space[{name!r}] must be a list of choices or a {{low, high, log}} mapping, got {dist!r}.")
+
+
 def _search_space(search_space: dict[str, Any] | None, with_refiner: bool) -> dict[str, Any]:
+    """The default space with ``search_space``'s entries on top, each checked (:func:`_check_distribution`)."""
     space = dict(DEFAULT_SEARCH_SPACE)
     unknown = set(search_space or {}) - set(space)
     if unknown:
@@ -146,15 +188,14 @@ def _search_space(search_space: dict[str, Any] | None, with_refiner: bool) -> di
     if not with_refiner:
         for name in _REFINER_PARAMS:
             space.pop(name)
-    return {name: dist for name, dist in space.items() if dist is not None}
+    return {name: _check_distribution(name, dist) for name, dist in space.items() if dist is not None}
 
 
-def _suggest(trial: optuna.Trial, name: str, dist: Any) -> Any:
+def _suggest(trial: optuna.Trial, name: str, dist: dict[str, Any] | list[Any]) -> Any:
+    """One trial value of a distribution checked by :func:`_check_distribution`."""
     if isinstance(dist, dict):
-        return trial.suggest_float(name, float(dist["low"]), float(dist["high"]), log=bool(dist.get("log", False)))
-    if isinstance(dist, (list, tuple)):
-        return trial.suggest_categorical(name, list(dist))
-    raise ValueError(f"search_space[{name!r}] must be a list of choices or a {{low, high, log}} mapping, got {dist!r}.")
+        return trial.suggest_float(name, dist["low"], dist["high"], log=dist["log"])
+    return trial.suggest_categorical(name, list(dist))
 
 
 def _sample(trial: optuna.Trial, search_space: dict[str, Any] | None, with_refiner: bool) -> dict[str, Any]:
@@ -293,7 +334,7 @@ def read_dataset_spec(dataset: Any) -> DatasetSpec | None:
         return from_minari(dataset, str(dataset.id))
     if not isinstance(dataset, (str, os.PathLike)):
         return None
-    path = Path(dataset)
+    path = Path(dataset).expanduser()  # as load_trajectories reads it
     if path.is_dir():
         data_path = path / "data" if (path / "data" / "metadata.json").is_file() else path
         if not (data_path / "metadata.json").is_file():
@@ -378,8 +419,10 @@ def resolve_envs(
     yaml_eval = hyperparams.get("eval_env_kwargs")
     cli = dict(cli_env_kwargs or {})
     notes: list[str] = []
-    spec = read_dataset_spec(hyperparams.get("dataset")) if from_dataset else None
+    # eval_maze alone reads the dataset's specs too (for the evaluation envs only)
+    spec = read_dataset_spec(hyperparams.get("dataset")) if from_dataset or eval_maze is not None else None
     name = repr(spec.dataset_id) if spec is not None else repr(hyperparams.get("dataset"))
+    data_env = spec.env_spec if spec is not None else None  # the env the data was collected in
 
     def check_id(found: EnvSpec, what: str) -> None:
         if found.id != env_id:
@@ -389,9 +432,9 @@ def resolve_envs(
             )
 
     # ------------------------------------------------------------ training env
-    if spec is not None and spec.env_spec is not None:
-        check_id(spec.env_spec, "env_spec")
-        data_kwargs = env_kwargs_of_spec(spec.env_spec)
+    if from_dataset and data_env is not None:
+        check_id(data_env, "env_spec")
+        data_kwargs = env_kwargs_of_spec(data_env)
         env_source = f"dataset {spec.dataset_id} env_spec"
         steps = data_kwargs.get("max_episode_steps")
         notes.append(f"Training env from the dataset {name}'s env_spec: {spec.env_spec.id}, max_episode_steps={steps}.")
@@ -418,7 +461,11 @@ def resolve_envs(
 
     # ------------------------------------------------------------ evaluation env
     maze = eval_maze or "eval_spec"
-    if maze == "data":
+    if maze == "data" and data_env is not None and not from_dataset:
+        check_id(data_env, "env_spec")
+        eval_kwargs = {**env_kwargs_of_spec(data_env), **cli}
+        eval_source = f"dataset {spec.dataset_id} env_spec (eval_maze: data, the env the data was collected in)"
+    elif maze == "data":
         eval_kwargs = dict(env_kwargs)
         eval_source = f"{env_source} (eval_maze: data, the env the data was collected in)"
     elif spec is not None and spec.eval_env_spec is not None:
@@ -433,12 +480,16 @@ def resolve_envs(
                 f"env_from_dataset: the dataset {name} gives no eval_env_spec here, so the evaluation envs use the "
                 f"YAML's eval_env_kwargs {dict(yaml_eval)}."
             )
-    elif eval_maze == "eval_spec" and not (spec is not None and spec.env_spec is not None):
+    elif eval_maze == "eval_spec" and data_env is None:
         raise ValueError(
             f"eval_maze: eval_spec, but the dataset {name} gives no eval_env_spec (it is not local or stores "
             "none) and the YAML entry has no eval_env_kwargs. Add eval_env_kwargs (the dataset's "
             "eval_env_spec kwargs) or use eval_maze: data."
         )
+    elif data_env is not None and not from_dataset:  # Minari stores no eval_env_spec when it is the collection env
+        check_id(data_env, "env_spec")
+        eval_kwargs = {**env_kwargs_of_spec(data_env), **cli}
+        eval_source = f"dataset {spec.dataset_id} env_spec (the dataset names no separate eval env)"
     else:  # Minari stores no eval_env_spec when the evaluation env is the collection env
         eval_kwargs = dict(env_kwargs)
         eval_source = env_source + (" (the dataset names no separate eval env)" if from_dataset else "")
@@ -477,8 +528,19 @@ class OfflineExperimentManager(ExperimentManager):
 
     # ------------------------------------------------------------------ hyperparameters
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        if not self.offline:
+            return super().read_hyperparameters()
+        # rl-zoo replaces the YAML's env_kwargs with --env-kwargs: keep the YAML's (the fallback of
+        # resolve_envs, which puts --env-kwargs on top of whichever env kwargs it uses).
+        cli_env_kwargs, self.env_kwargs = self.env_kwargs, {}
+        try:
+            return self._read_offline_hyperparameters()
+        finally:
+            self.env_kwargs = cli_env_kwargs
+
+    def _read_offline_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
         loads_trial = bool(self.storage and self.study_name and self.trial_id is not None)
-        if not (self.offline and loads_trial):
+        if not loads_trial:
             return super().read_hyperparameters()
         # rl-zoo skips --trial-id 0 (falsy) and replaces policy_kwargs wholesale: load the trial here,
         # apply it over the YAML entry (merging policy_kwargs), then the -params overrides on top.
@@ -496,8 +558,6 @@ class OfflineExperimentManager(ExperimentManager):
             )
         hyperparams.update(study_hyperparams)
         hyperparams.update(custom or {})
-        if self.env_kwargs and "env_kwargs" in hyperparams:
-            hyperparams["env_kwargs"] = self.env_kwargs
         saved_hyperparams = OrderedDict((key, hyperparams[key]) for key in sorted(hyperparams))
         print("Hyperparameters with the trial's values:")
         pprint(saved_hyperparams)

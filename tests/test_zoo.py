@@ -247,11 +247,15 @@ def test_paper_yaml_entries(name: str) -> None:
 
 
 # ---------------------------------------------------------------------- experiment manager
-def make_manager(config: Path, env_id: str, tmp_path: Path, **kwargs: Any) -> zoo.OfflineExperimentManager:
+def make_manager(
+    config: Path, env_id: str, tmp_path: Path, cli_env_kwargs: dict | None = None, **kwargs: Any
+) -> zoo.OfflineExperimentManager:
+    """rl-zoo's manager as ``train`` builds it; ``cli_env_kwargs`` plays ``--env-kwargs``."""
     zoo.register()
-    args = argparse.Namespace(env_kwargs=None)
+    args = argparse.Namespace(env_kwargs=cli_env_kwargs)
     return zoo.OfflineExperimentManager(
-        args, "drdt3", env_id, str(tmp_path / "logs"), config=str(config), eval_freq=10, **kwargs
+        args, "drdt3", env_id, str(tmp_path / "logs"), config=str(config), eval_freq=10,
+        env_kwargs=cli_env_kwargs, **kwargs,
     )
 
 
@@ -282,6 +286,50 @@ def test_manager_refuses_normalize_and_ignores_n_envs(pendulum_dataset: str, tmp
     assert manager.n_envs == 1 and model.env.num_envs == 1
     config = write_yaml(tmp_path / "s.yml", "Pendulum-v1", pendulum_entry(search_space={"gamma": [0.9]}))
     with pytest.raises(ValueError, match="Unknown search_space"):
+        make_manager(config, "Pendulum-v1", tmp_path).setup_experiment()
+
+
+@pytest.mark.parametrize("yaml_eval", [False, True])
+def test_cli_env_kwargs_go_on_top_of_the_yaml_env_kwargs(pendulum_dataset: str, tmp_path: Path, yaml_eval: bool) -> None:
+    """rl-zoo replaces a YAML entry's env_kwargs with --env-kwargs; for our algorithms they go on top (the
+    module docstring), for the training env and the evaluation env alike."""
+    entry = pendulum_entry(env_kwargs={"max_episode_steps": 50, "g": 5.0})
+    if yaml_eval:
+        entry["eval_env_kwargs"] = {"max_episode_steps": 30, "g": 5.0}
+    config = write_yaml(tmp_path / "p.yml", "Pendulum-v1", entry)
+    manager = make_manager(config, "Pendulum-v1", tmp_path, cli_env_kwargs={"g": 7.0})
+    model, _ = manager.setup_experiment()
+    model._init_callback(manager.callbacks)
+    (eval_callback,) = [cb for cb in manager.callbacks if isinstance(cb, EvalCallback)]
+    train_spec, eval_spec = model.env.get_attr("spec")[0], eval_callback.eval_env.get_attr("spec")[0]
+    assert (train_spec.max_episode_steps, train_spec.kwargs["g"]) == (50, 7.0)
+    assert (eval_spec.max_episode_steps, eval_spec.kwargs["g"]) == (30 if yaml_eval else 50, 7.0)
+    assert model.env.get_attr("g")[0] == eval_callback.eval_env.get_attr("g")[0] == 7.0
+
+
+def test_search_space_entries_are_checked_and_yaml_numbers_read(pendulum_dataset: str, tmp_path: Path) -> None:
+    # PyYAML reads YAML 1.1, where 1e-1 (no dot) is a string: read as the number it spells, as a range's bounds are.
+    space = yaml.safe_load("dt3_loss_coef: [1e-1, 2e-1]\nlearning_rate: {low: 1e-5, high: 1e-3, log: true}")
+    assert space["dt3_loss_coef"] == ["1e-1", "2e-1"] and space["learning_rate"]["low"] == "1e-5"
+    params = zoo.sample_drdt3_params(optuna.create_study().ask(), 1, 1, {}, search_space=space)
+    assert params["dt3_loss_coef"] in (0.1, 0.2) and 1e-5 <= params["learning_rate"] <= 1e-3
+    assert zoo._search_space({"batch_size": ["64", 128]}, True)["batch_size"] == [64, 128]
+    for bad, match in [
+        ({"learning_rate": {"low": 1e-5}}, "keys low, high"),
+        ({"learning_rate": {"low": 1e-5, "high": 1e-3, "step": 1e-5}}, "keys low, high"),
+        ({"learning_rate": {"low": 1e-3, "high": 1e-5}}, "low < high"),
+        ({"learning_rate": {"low": 0.0, "high": 1e-3, "log": True}}, "low > 0"),
+        ({"learning_rate": {"low": 1e-5, "high": 1e-3, "log": "yes"}}, "log must be true or false"),
+        ({"batch_size": []}, "empty list"),
+        ({"batch_size": ["big"]}, "'big' is not a number"),
+        ({"dt3_loss_coef": [True]}, "True is not a number"),
+        ({"embed_dim": 64}, "must be a list of choices"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            zoo._search_space(bad, with_refiner=True)
+    # and the manager refuses a bad space at set-up, before a trial runs
+    config = write_yaml(tmp_path / "s.yml", "Pendulum-v1", pendulum_entry(search_space={"learning_rate": {"low": 1e-5}}))
+    with pytest.raises(ValueError, match="keys low, high"):
         make_manager(config, "Pendulum-v1", tmp_path).setup_experiment()
 
 

@@ -231,6 +231,36 @@ def test_eval_maze_errors() -> None:
         zoo.resolve_envs({"eval_maze": "eval_spec", "env_kwargs": {"continuing_task": True}}, "AntMaze_UMaze-v4")
 
 
+def test_eval_maze_alone_reads_the_dataset_specs(minari_tmp: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``eval_maze`` without ``env_from_dataset``: training on the YAML's env, evaluation from the dataset."""
+    spec, eval_spec = antmaze_specs(eval_max_episode_steps=50)
+    write("local/antmaze/umaze-v1", "AntMaze_UMaze-v4", [np.ones(700)], spec, eval_spec)
+    yaml_kwargs = {"maze_map": EVAL_MAP, "continuing_task": False, "max_episode_steps": 90}
+    entry = {"dataset": "local/antmaze/umaze-v1", "env_kwargs": yaml_kwargs}
+
+    resolved = zoo.resolve_envs({**entry, "eval_maze": "eval_spec"}, "AntMaze_UMaze-v4", {"reset_target": True})
+    assert resolved.env_kwargs == {**yaml_kwargs, "reset_target": True}  # training: the YAML's, --env-kwargs on top
+    assert resolved.eval_env_kwargs == {**dict(eval_spec.kwargs), "max_episode_steps": 50, "reset_target": True}
+    assert resolved.eval_source == "dataset local/antmaze/umaze-v1 eval_env_spec"
+
+    resolved = zoo.resolve_envs({**entry, "eval_maze": "data"}, "AntMaze_UMaze-v4")
+    assert resolved.env_kwargs == yaml_kwargs
+    assert resolved.eval_env_kwargs == {**dict(spec.kwargs), "max_episode_steps": 700}  # the data's maze
+    assert resolved.eval_env_kwargs["maze_map"] == DATA_MAP
+
+    # No eval_maze and no env_from_dataset: rl-zoo's rule, the dataset's metadata unread.
+    resolved = zoo.resolve_envs(entry, "AntMaze_UMaze-v4")
+    assert resolved.env_kwargs == resolved.eval_env_kwargs == yaml_kwargs
+
+    # A dataset directory written with "~" is read (as load_trajectories reads it), not "missing".
+    monkeypatch.setenv("HOME", str(minari_tmp))
+    found = zoo.read_dataset_spec("~/local/antmaze/umaze-v1")
+    assert found is not None and found.found and found.eval_env_spec is not None
+    assert found.eval_env_spec.kwargs["maze_map"] == EVAL_MAP
+    resolved = zoo.resolve_envs({"dataset": "~/local/antmaze/umaze-v1", "env_from_dataset": True}, "AntMaze_UMaze-v4")
+    assert resolved.env_kwargs == {**dict(spec.kwargs), "max_episode_steps": 700}
+
+
 # ---------------------------------------------------------------------- Adroit
 @pytest.mark.parametrize("name", PAPER_FILES)
 @pytest.mark.parametrize(
