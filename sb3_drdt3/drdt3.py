@@ -36,7 +36,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import safe_mean
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 
 from sb3_drdt3.compiling import compile_method
 from sb3_drdt3.data import (
@@ -46,7 +46,7 @@ from sb3_drdt3.data import (
     check_action_space,
     load_trajectories,
 )
-from sb3_drdt3.data.checks import actions_outside
+from sb3_drdt3.data.checks import check_actions_within
 from sb3_drdt3.fast_acting import forget_fast_actor
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
 from sb3_drdt3.serialization import atomic_target, prepare_load, read_model_zip
@@ -426,14 +426,7 @@ class DRDT3(BaseAlgorithm):
         """Check the dataset against the model's spaces; store statistics, reference scores and the
         target return (the part of :meth:`setup_dataset` after loading)."""
         buffer.check_env(self.observation_space, self.action_space)
-        low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)
-        if actions_outside(buffer.actions, low, high).any():
-            excess = max(float(np.max(buffer.actions - high)), float(np.max(low - buffer.actions)))
-            raise DatasetError(
-                f"Dataset actions lie up to {excess:.4g} outside the action space bounds "
-                f"[{low}, {high}]: the dataset does not come from this env's action space. "
-                "Rescale or clip the dataset's actions before loading it."
-            )
+        check_actions_within(buffer.actions, self.action_space)
         if buffer.max_timestep > self.policy.max_timestep and self.verbose >= 1:
             warnings.warn(
                 f"The dataset has episodes of {buffer.max_timestep} steps but the timestep embedding "
@@ -455,6 +448,19 @@ class DRDT3(BaseAlgorithm):
     @staticmethod
     def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
         env = BaseAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+        layer = env
+        while isinstance(layer, VecEnvWrapper):
+            if isinstance(layer, VecNormalize) and layer.norm_obs:
+                warnings.warn(
+                    "The env chain holds a VecNormalize with norm_obs=True: the policy normalises observations "
+                    "with the dataset's statistics itself, so it would see them normalised twice (unless the "
+                    "dataset holds normalised observations). Use VecNormalize(..., norm_obs=False), or no "
+                    "VecNormalize (its rewards are not needed: the return-to-go uses the env's own).",
+                    UserWarning,
+                    stacklevel=3,
+                )
+                break
+            layer = layer.venv
         # The tag must come from the outermost wrapper: a VecRewardFeedback further in a user's chain
         # gets one more on top, which passes on the inner one's rewards (see sb3_drdt3.wrappers).
         if not isinstance(env, VecRewardFeedback):

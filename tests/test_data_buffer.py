@@ -415,3 +415,25 @@ def test_inferred_action_space_checked_against_env_bounds(data):
     buffer.check_env(spaces.Box(-np.inf, np.inf, (4,)), spaces.Box(-1.0, 1.0, (2,)))
     with pytest.raises(DatasetError, match="inferred from the data"):
         buffer.check_env(spaces.Box(-np.inf, np.inf, (4,)), spaces.Box(-0.5, 0.5, (2,)))
+
+
+class _BoxEnv(gym.Env):
+    """Spaces only: what load_trajectories reads of an env."""
+
+    def __init__(self, obs_dim: int, low: float, high: float, act_dim: int) -> None:
+        self.observation_space = spaces.Box(-np.inf, np.inf, (obs_dim,))
+        self.action_space = spaces.Box(low, high, (act_dim,))
+
+
+@pytest.mark.parametrize("as_episodes", [False, True])
+def test_env_given_refuses_actions_outside_its_bounds(data, as_episodes):
+    """Sources without spaces take the env's; data outside its bounds is refused as without an env
+    (inferred space, then check_env) and as training refuses it, not loaded with a warning."""
+    source = split_episodes(data) if as_episodes else data
+    load_trajectories(source, _BoxEnv(4, -1.0, 1.0, 2))  # actions in [-1, 1]: loads
+    with pytest.raises(DatasetError, match="inferred from the data"):
+        load_trajectories(source).check_env(spaces.Box(-np.inf, np.inf, (4,)), spaces.Box(-0.5, 0.5, (2,)))
+    excess = float(np.max(np.abs(data["actions"]))) - 0.5
+    with pytest.raises(DatasetError, match=f"lie up to {excess:.4g} outside the action space bounds"), \
+            pytest.warns(UserWarning, match="outside the action space bounds"):
+        load_trajectories(source, _BoxEnv(4, -0.5, 0.5, 2))

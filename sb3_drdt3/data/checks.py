@@ -3,7 +3,8 @@
 - :func:`check_action_space`: DRDT3 acts in a continuous, bounded Box (the algorithm, the policy,
   every loader and dataset builder call it, as SB3's ``supported_action_spaces`` is checked once);
 - :data:`ACTION_BOUND_TOLERANCE` and :func:`actions_outside`: how far outside its bounds a dataset
-  action may lie (float noise) and still count as inside;
+  action may lie (float noise) and still count as inside; :func:`check_actions_within` refuses data
+  outside an env's bounds (the model and ``load_trajectories(source, env)``);
 - :func:`same_structure`: whether two observation spaces have the same type, Dict keys and shapes;
 - :func:`check_step_arrays` / :func:`n_rows`: per-step arrays of one length, not empty.
 
@@ -55,6 +56,22 @@ def actions_outside(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> n
     low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
     tol = ACTION_BOUND_TOLERANCE * np.maximum(1.0, np.abs(high - low))
     return (actions < low - tol) | (actions > high + tol)
+
+
+def check_actions_within(actions: np.ndarray, action_space: spaces.Box) -> None:
+    """Refuse dataset ``actions`` ``(N, act_dim)`` that lie outside an env's ``action_space`` bounds.
+
+    :raises DatasetError: naming how far outside they lie and the fix
+    """
+    low = np.asarray(action_space.low, dtype=np.float64).reshape(-1)
+    high = np.asarray(action_space.high, dtype=np.float64).reshape(-1)
+    if actions_outside(actions, low, high).any():
+        excess = max(float(np.max(actions - high)), float(np.max(low - actions)))
+        raise DatasetError(
+            f"Dataset actions lie up to {excess:.4g} outside the action space bounds "
+            f"[{low}, {high}]: the dataset does not come from this env's action space. "
+            "Rescale or clip the dataset's actions before loading it."
+        )
 
 
 def same_structure(a: spaces.Space, b: spaces.Space) -> bool:

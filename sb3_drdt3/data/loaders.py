@@ -31,7 +31,7 @@ from sb3_drdt3.data._minari import (
     split_flat_episodes,
 )
 from sb3_drdt3.data.buffer import TrajectoryBuffer, check_float32_range
-from sb3_drdt3.data.checks import check_action_space, check_step_arrays
+from sb3_drdt3.data.checks import check_action_space, check_actions_within, check_step_arrays
 from sb3_drdt3.data.d4rl import D4RL_REQUIRED_KEYS
 from sb3_drdt3.data.errors import DatasetError
 from sb3_drdt3.data.spaces import flat_dim, flatten_observation, flatten_space, observation_leaves
@@ -79,7 +79,8 @@ def load_trajectories(
           final truncated episode;
         - a list of episode dicts (see :meth:`TrajectoryBuffer.from_episodes`).
     :param env: gymnasium Env or SB3 VecEnv; when given the dataset is checked against its spaces
-        (:meth:`TrajectoryBuffer.check_env`), and sources without spaces take the env's spaces
+        (:meth:`TrajectoryBuffer.check_env`; every action must lie within the env's bounds, as
+        training requires), and sources without spaces take the env's spaces
     :param seed: seed of the buffer's sampling generator
     :param ref_min_score: override/provide the reference score of the random policy
     :param ref_max_score: override/provide the reference score of the expert policy
@@ -135,6 +136,7 @@ def load_trajectories(
         buffer.ref_max_score = float(ref_max_score)
     if env is not None:
         buffer.check_env(env_obs_space, env_act_space)
+        check_actions_within(buffer.actions, env_act_space)  # as the model refuses them
     return buffer
 
 
