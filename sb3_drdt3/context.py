@@ -2,7 +2,7 @@
 
 One home for the context rule that :class:`sb3_drdt3.policies.SeqPolicy` (torch) and
 :class:`sb3_drdt3.export.OnnxSeqPolicy` (onnxruntime) both follow, so that either accepts the
-other's context. Windows are left-aligned like the training windows: the real steps of row ``b``
+other's context. Windows are left-padded like the training windows: the real steps of row ``b``
 occupy the last ``lengths[b]`` of its K slots, the newest step is at position K-1.
 
 Each step (:func:`advance_context`) shifts every window left by one slot and writes the new step
@@ -34,7 +34,7 @@ MISSING_REWARDS = (
 
 
 class SeqContext(NamedTuple):
-    """The rolling K-step context of ``n_envs`` episodes, left-aligned like the training windows.
+    """The rolling K-step context of ``n_envs`` episodes, left-padded like the training windows.
 
     Real steps occupy the last ``lengths[b]`` of the K slots of row ``b``; the newest step is at
     position K-1. All arrays are numpy, so SB3's evaluation loops can pass them back verbatim.
@@ -60,7 +60,7 @@ def initial_context(n_envs: int, context_len: int, obs_dim: int, act_dim: int) -
 
 
 def window_mask(lengths: np.ndarray, context_len: int) -> np.ndarray:
-    """``(n, K)`` bool, True on the real steps of left-aligned windows holding ``lengths`` ``(n,)`` steps."""
+    """``(n, K)`` bool, True on the real steps of left-padded windows holding ``lengths`` ``(n,)`` steps."""
     k = context_len
     return np.arange(k)[None, :] >= (k - np.asarray(lengths))[:, None]
 

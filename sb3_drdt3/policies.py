@@ -471,7 +471,7 @@ class SeqPolicy(BasePolicy):
         return self._act_on_context(context, deterministic)
 
     def _window_mask(self, lengths: np.ndarray) -> np.ndarray:
-        """``(n, K)`` bool, True on the real steps of left-aligned windows holding ``lengths`` ``(n,)`` steps."""
+        """``(n, K)`` bool, True on the real steps of left-padded windows holding ``lengths`` ``(n,)`` steps."""
         return seq_context.window_mask(lengths, self.context_len)
 
     def _act_on_context(self, context: SeqContext, deterministic: bool) -> th.Tensor:

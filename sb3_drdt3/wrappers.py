@@ -11,11 +11,14 @@ DRDT3 applies this wrapper itself (``_wrap_env``), to its own env and to the eva
 ``EvalCallback``; use ``model.wrap_env(env)`` for an env you evaluate yourself.
 
 The tag must reach the policy, so the wrapper that tags has to be the outermost one: a wrapper on top
-that returns new observation arrays (``VecNormalize``, which copies them) drops it. When a chain
-already holds a ``VecRewardFeedback`` further in, ``model.wrap_env`` (and DRDT3's own wrapping) adds
-one more on the outside, which tags with the *inner* one's rewards: the env's rewards as they were
-before the outer wrappers changed them (``VecNormalize`` scales rewards), which is what the
-return-to-go needs.
+that returns new observation arrays (``VecNormalize``, which copies them) drops it. The return-to-go
+needs the env's own rewards, not rewards a wrapper in between has changed (``VecNormalize`` scales and
+clips them), so the tags carry:
+
+* the rewards of a ``VecRewardFeedback`` further in, when the chain holds one (``model.wrap_env``
+  and DRDT3's own wrapping add one more on the outside, which passes the inner one's on);
+* else, when the chain holds a ``VecNormalize``, the innermost one's original (unnormalised) rewards;
+* else the rewards the wrapped env returns.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvObs, VecEnvStepReturn
 
 
@@ -60,6 +63,16 @@ def get_prev_rewards(obs: Any) -> np.ndarray | None:
     return getattr(obs, "prev_rewards", None)
 
 
+def innermost_vec_normalize(venv: VecEnv) -> VecNormalize | None:
+    """The innermost :class:`~stable_baselines3.common.vec_env.VecNormalize` of ``venv``'s wrapper chain, or None."""
+    found = None
+    while isinstance(venv, VecEnvWrapper):
+        if isinstance(venv, VecNormalize):
+            found = venv
+        venv = venv.venv
+    return found
+
+
 def inner_reward_feedback(venv: VecEnv) -> VecRewardFeedback | None:
     """The outermost :class:`VecRewardFeedback` in ``venv``'s wrapper chain (``venv`` itself included), or None."""
     while isinstance(venv, VecEnvWrapper):
@@ -79,12 +92,14 @@ class VecRewardFeedback(VecEnvWrapper):
     :param venv: the vectorised env to wrap. This wrapper must be the outermost one (a wrapper applied
         on top of it may return untagged observations). If ``venv`` already holds a
         ``VecRewardFeedback`` further in, the tags carry that wrapper's rewards (the rewards before
-        any wrapper in between changed them), not the rewards ``venv`` returns.
+        any wrapper in between changed them); else, if it holds a ``VecNormalize``, the innermost
+        one's original rewards; else the rewards ``venv`` returns.
     """
 
     def __init__(self, venv: VecEnv) -> None:
         super().__init__(venv)
         self._source = inner_reward_feedback(venv)
+        self._normalizer = None if self._source is not None else innermost_vec_normalize(venv)
         self.last_rewards = np.zeros(self.num_envs)
 
     def reset(self) -> VecEnvObs:
@@ -94,6 +109,11 @@ class VecRewardFeedback(VecEnvWrapper):
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
-        source = rewards if self._source is None else self._source.last_rewards
+        if self._source is not None:
+            source = self._source.last_rewards
+        elif self._normalizer is not None:
+            source = self._normalizer.get_original_reward()
+        else:
+            source = rewards
         self.last_rewards = np.asarray(source, dtype=np.float64).copy()
         return tag_observation(obs, self.last_rewards), rewards, dones, infos

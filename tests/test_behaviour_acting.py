@@ -7,6 +7,7 @@ Tiny random data and tiny models; every check compares with a computation writte
 from __future__ import annotations
 
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -198,16 +199,21 @@ class CopyObservations(VecEnvWrapper):
         return np.array(obs), rewards, dones, infos
 
 
-@pytest.mark.parametrize("outer", ["copy", "vecnormalize"])
+@pytest.mark.parametrize("outer", ["copy", "vecnormalize", "vecnormalize_alone"])
 def test_reward_feedback_inside_a_users_wrapper_chain(outer):
     """VecRewardFeedback not outermost: the wrappers on top drop its tag. wrap_env adds one more on
     the outside that passes on the inner one's rewards (the env's rewards, not VecNormalize's scaled
-    ones), so predict works and acts exactly as a hand loop on the raw env that feeds the raw rewards."""
+    ones), so predict works and acts exactly as a hand loop on the raw env that feeds the raw rewards.
+    A VecNormalize without an inner VecRewardFeedback: the tags carry its original rewards."""
     model = make()
     randomise_weights(model)
     n_steps, seed = 20, 5
-    inner = VecRewardFeedback(DummyVecEnv([lambda: RandomEnv(ep_len=6)]))
-    chain = CopyObservations(inner) if outer == "copy" else VecNormalize(inner, norm_obs=False, norm_reward=True)
+    base = DummyVecEnv([lambda: RandomEnv(ep_len=6)])
+    if outer == "vecnormalize_alone":
+        chain = VecNormalize(base, norm_obs=False, norm_reward=True)
+    else:
+        inner = VecRewardFeedback(base)
+        chain = CopyObservations(inner) if outer == "copy" else VecNormalize(inner, norm_obs=False, norm_reward=True)
     chain.seed(seed)
     action, state = model.predict(chain.reset(), None, np.array([True]))
     obs, *_ = chain.step(action)
@@ -236,8 +242,17 @@ def test_reward_feedback_inside_a_users_wrapper_chain(outer):
         if terminated or truncated:
             obs, _ = env.reset()
     np.testing.assert_allclose(taken, by_hand, rtol=0, atol=1e-6)
-    if outer == "vecnormalize":  # the chain's rewards were not the raw ones the context used
+    if outer != "copy":  # the chain's rewards were not the raw ones the context used
         assert not np.allclose(scaled_rewards, raw_rewards)
+
+
+def test_a_vecnormalize_that_normalises_observations_gets_a_warning():
+    model = make()
+    with pytest.warns(UserWarning, match="norm_obs=True"):
+        model.wrap_env(VecNormalize(DummyVecEnv([RandomEnv]), norm_obs=True, norm_reward=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model.wrap_env(VecNormalize(DummyVecEnv([RandomEnv]), norm_obs=False, norm_reward=True))
 
 
 def test_explicit_cpu_device_and_load_on_a_device(tmp_path):
