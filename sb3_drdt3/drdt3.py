@@ -31,6 +31,7 @@ from stable_baselines3.common.callbacks import (
     ConvertCallback,
     EvalCallback,
     ProgressBarCallback,
+    StopTrainingOnMaxEpisodes,
 )
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
@@ -538,22 +539,38 @@ class DRDT3(BaseAlgorithm):
             callback = CallbackList(callback)
         if not isinstance(callback, BaseCallback):
             callback = ConvertCallback(callback)
+        if type(callback) is ProgressBarCallback:
+            callback = GradientStepProgressBar()
         if progress_bar:
             callback = CallbackList([callback, GradientStepProgressBar()])
-        self._wrap_eval_envs(callback)
+        self._adapt_callbacks(callback)
         callback.init_callback(self)
         return callback
 
-    def _wrap_eval_envs(self, callback: BaseCallback) -> None:
-        """Give every EvalCallback's env the reward feedback (recursing into lists and children)."""
+    def _adapt_callbacks(self, callback: BaseCallback) -> None:
+        """Fit SB3's callbacks to offline training, recursing into lists and children: every EvalCallback's
+        env gets the reward feedback, SB3's progress bar counts gradient steps, and a callback that counts
+        env episodes (which offline training never runs) is refused."""
+        if isinstance(callback, StopTrainingOnMaxEpisodes):
+            raise ValueError(
+                "StopTrainingOnMaxEpisodes counts the episodes of the training env, and offline training steps "
+                "no env (one timestep is one gradient step), so it would never stop training. Use "
+                "total_timesteps, or StopTrainingOnRewardThreshold / StopTrainingOnNoModelImprovement inside "
+                "an EvalCallback."
+            )
         if isinstance(callback, EvalCallback):
             callback.eval_env = self._wrap_env(callback.eval_env, self.verbose)
+        if isinstance(callback, CallbackList):  # SB3's progress bar advances by n_envs per call
+            callback.callbacks = [
+                GradientStepProgressBar() if type(child) is ProgressBarCallback else child
+                for child in callback.callbacks
+            ]
         for child in getattr(callback, "callbacks", []):
-            self._wrap_eval_envs(child)
+            self._adapt_callbacks(child)
         for attr in ("callback", "callback_on_new_best", "callback_after_eval"):
             child = getattr(callback, attr, None)
             if isinstance(child, BaseCallback):
-                self._wrap_eval_envs(child)
+                self._adapt_callbacks(child)
 
     def learn(
         self: SelfDRDT3,
@@ -567,7 +584,9 @@ class DRDT3(BaseAlgorithm):
         """Train for ``total_timesteps`` gradient steps on the dataset.
 
         :param total_timesteps: gradient steps (one callback ``on_step`` each).
-        :param callback: SB3 callback(s): EvalCallback, CheckpointCallback, ... all work.
+        :param callback: SB3 callback(s): EvalCallback, CheckpointCallback, the StopTraining callbacks of an
+            EvalCallback... work; ``StopTrainingOnMaxEpisodes`` is refused (no env episodes run here), and
+            ``self.locals`` holds no ``dones`` / ``infos`` / ``rewards``.
         :param log_interval: dump the logger every this many gradient steps (``None`` or 0: never).
         :param tb_log_name: TensorBoard run name (default: the algorithm's class name, ``"DRDT3"``, ``"DT3"``
             or ``"DT"``, as SB3's algorithms use theirs).
@@ -591,8 +610,10 @@ class DRDT3(BaseAlgorithm):
         steps_at_start = self.num_timesteps
         while self.num_timesteps < total_timesteps:
             callback.on_rollout_start()
-            # The progress of this step (SB3's off-policy algorithms update it before training too):
-            # the first step of a continued learn() must not reuse the previous call's final value.
+            # The progress before this step (SB3's off-policy algorithms train on the progress after the
+            # step's count, 1 - k / total for step k; here step k sees 1 - (k - 1) / total, so a schedule's
+            # first value is used and its last is not): the first step of a continued learn() must not
+            # reuse the previous call's final value.
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             losses = self.train_step(buffer)
             self.num_timesteps += 1

@@ -23,6 +23,8 @@ from stable_baselines3.common.callbacks import (
     CallbackList,
     CheckpointCallback,
     EvalCallback,
+    ProgressBarCallback,
+    StopTrainingOnMaxEpisodes,
     StopTrainingOnNoModelImprovement,
 )
 from stable_baselines3.common.evaluation import evaluate_policy
@@ -907,3 +909,31 @@ def test_evaluate_reports_raw_and_normalised_scores(episodes):
     from sb3_drdt3.evaluation import reference_scores
 
     assert reference_scores(hopper) == (*D4RL_REF_SCORES["hopper"], "D4RL constants for hopper")
+
+
+def test_sb3_progress_bar_counts_gradient_steps_and_episode_callbacks_are_refused(episodes, monkeypatch, tmp_path):
+    """SB3's ProgressBarCallback advances by n_envs per call; passed in callback= (alone or in a list) it
+    advances once per gradient step, as progress_bar=True does. StopTrainingOnMaxEpisodes could never fire."""
+    positions = []
+
+    class Bar:  # stands in for tqdm: records the updates
+        def __init__(self, total: int) -> None:
+            self.n, self.total = 0, total
+
+        def update(self, n: int) -> None:
+            self.n += n
+
+        def refresh(self) -> None: ...
+
+        def close(self) -> None:
+            positions.append((self.n, self.total))
+
+    import stable_baselines3.common.callbacks as sb3_callbacks
+
+    monkeypatch.setattr(sb3_callbacks, "tqdm", Bar)
+    model = make_model(episodes, env=DummyVecEnv([ToyTargetEnv] * 3))
+    model.learn(10, callback=ProgressBarCallback())
+    model.learn(10, callback=[CheckpointCallback(1000, str(tmp_path)), ProgressBarCallback()])
+    assert positions == [(10, 10), (10, 10)]
+    with pytest.raises(ValueError, match="StopTrainingOnMaxEpisodes counts the episodes"):
+        model.learn(10, callback=CallbackList([StopTrainingOnMaxEpisodes(max_episodes=2)]))
