@@ -420,3 +420,75 @@ def test_collect_with_a_sequence_model_carries_its_context(minari_tmp):
     wrapped = collect_dataset(short, Wrapper(), "test/pend/wrapped-v0", 40, seed=7, deterministic=True)
     for ours, theirs in zip(wrapped.iterate_episodes(), recorded):
         np.testing.assert_array_equal(ours.actions, theirs)
+
+
+class _PlainWrapper(gym.Wrapper):
+    """A hand-written wrapper (no RecordConstructorArgs): gymnasium cannot recreate it, Minari cannot store it."""
+
+
+class _InPlaceEnv(gym.Env):
+    """Returns the same observation array every step, updated in place: ``[t, last action]``."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self) -> None:
+        self._obs = np.zeros(2, np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._obs[:] = 0.0
+        return self._obs, {}
+
+    def step(self, action):
+        self._obs[0] += 1.0
+        self._obs[1] = float(action[0])
+        return self._obs, 1.0, False, self._obs[0] >= 5, {}
+
+
+def test_specs_are_checked_before_anything_is_collected(minari_tmp):
+    """A spec Minari cannot store: the collection env's is dropped with a warning (as for an env without
+    one); an eval env's raises, before the policy is called once."""
+    calls = []
+
+    def policy(obs):
+        calls.append(1)
+        return np.zeros(1, np.float32)
+
+    with pytest.raises(DatasetError, match="has no spec"):
+        collect_dataset("Pendulum-v1", policy, "test/evalnospec-v0", 50, eval_env=_InPlaceEnv())
+    with pytest.raises(DatasetError, match="spec cannot be stored"):
+        collect_dataset("Pendulum-v1", policy, "test/evalwrap-v0", 50, eval_env=_PlainWrapper(gym.make("Pendulum-v1")))
+    with pytest.raises(DatasetError, match="eval_env='NoSuchEnv-v9'"):
+        collect_dataset("Pendulum-v1", policy, "test/evalid-v0", 50, eval_env="NoSuchEnv-v9")
+    assert calls == [] and minari.list_local_datasets() == {}
+
+    with pytest.warns(UserWarning, match="no storable spec.*RecordConstructorArgs"):
+        collect_dataset(_PlainWrapper(gym.make("Pendulum-v1")), policy, "test/wrapped-v0", 30)
+    buffer = load_trajectories("test/wrapped-v0")
+    assert buffer.n_steps == 30 and buffer.env_spec is None
+    gym.register("Test/ClassEntryPoint-v0", entry_point=_InPlaceEnv, max_episode_steps=100)
+    try:
+        with pytest.warns(UserWarning, match="no storable spec"):
+            collect_dataset("Test/ClassEntryPoint-v0", policy, "test/classentry-v0", 12)
+    finally:
+        gym.registry.pop("Test/ClassEntryPoint-v0")
+    assert load_trajectories("test/classentry-v0").n_steps == 12
+
+
+def test_observations_are_copied_from_an_env_that_reuses_its_array(minari_tmp):
+    actions = [np.array([0.1 * (i + 1)], np.float32) for i in range(8)]
+    it = iter(actions)
+    collect_dataset(_InPlaceEnv(), lambda obs: next(it), "test/inplace-v0", 8, seed=0)
+    first, second = minari.load_dataset("test/inplace-v0").iterate_episodes()
+    expected = np.array([[t, 0.0 if t == 0 else 0.1 * t] for t in range(6)], np.float32)  # [t, last action]
+    np.testing.assert_allclose(first.observations, expected, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(second.observations, [[0, 0], [1, 0.6], [2, 0.7], [3, 0.8]], rtol=0, atol=1e-6)
+
+
+def test_collect_refuses_a_bad_seed_and_degenerate_reference_scores(minari_tmp):
+    with pytest.raises(DatasetError, match="seed must be an int"):
+        collect_dataset("Pendulum-v1", None, "test/seed-v0", 5, seed=None)
+    for low, high in [(10.0, 10.0), (float("nan"), 1.0), (0.0, float("inf"))]:
+        with pytest.raises(DatasetError, match="must be finite and differ"):
+            collect_dataset("Pendulum-v1", None, "test/ref-v0", 5, ref_min_score=low, ref_max_score=high)

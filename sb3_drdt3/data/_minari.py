@@ -177,12 +177,22 @@ def env_specs(dataset: minari.MinariDataset) -> tuple[EnvSpec | None, EnvSpec | 
 
 
 def check_ref_scores(ref_min_score: float | None, ref_max_score: float | None) -> None:
-    """Both reference scores or neither (Minari would otherwise estimate or drop one silently)."""
+    """Both reference scores or neither (Minari would otherwise estimate or drop one silently), finite and
+    different (normalised scores divide by their difference)."""
     if (ref_min_score is None) != (ref_max_score is None):
         raise DatasetError(
             f"Got ref_min_score={ref_min_score} and ref_max_score={ref_max_score}: pass both or neither. "
             "(Minari would estimate a missing ref_min_score by running 100 random-policy episodes; do that "
             "explicitly with minari.utils.get_average_reference_score if you want it.)"
+        )
+    if ref_min_score is None:
+        return
+    low, high = float(ref_min_score), float(ref_max_score)
+    if not (np.isfinite(low) and np.isfinite(high)) or low == high:
+        raise DatasetError(
+            f"Got ref_min_score={ref_min_score} and ref_max_score={ref_max_score}: they must be finite and differ "
+            "(a normalised score is 100 * (return - ref_min_score) / (ref_max_score - ref_min_score)). Pass the "
+            "returns of a random and an expert policy, or neither."
         )
 
 

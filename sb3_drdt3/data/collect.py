@@ -61,6 +61,78 @@ def _make_env(env: EnvLike) -> gym.Env:
     )
 
 
+def _spec_problem(spec: EnvSpec) -> str | None:
+    """Why Minari cannot store ``spec`` (its JSON form) or gym.make cannot rebuild it, or None when both can."""
+    unrecreatable = [wrapper.name for wrapper in spec.additional_wrappers if wrapper.kwargs is None]
+    if unrecreatable:
+        return (
+            f"the wrapper(s) {unrecreatable} do not inherit gymnasium.utils.RecordConstructorArgs, so gym.make "
+            "cannot recreate them"
+        )
+    try:
+        spec.to_json()
+    except (ValueError, TypeError) as error:  # a wrapper without RecordConstructorArgs, a class entry point
+        return str(error)
+    return None
+
+
+def _specs_to_store(gym_env: gym.Env, eval_env: EnvLike | None) -> tuple[EnvSpec | None, EnvSpec | None]:
+    """The env specs a new dataset stores, checked before anything is collected or written.
+
+    The collection env's spec is stored when Minari can store it; else the dataset stores none (it cannot
+    recover its env) and a warning says why and how to fix it. ``eval_env`` is stored only as asked: an
+    eval env whose spec is missing or cannot be stored raises (None: Minari uses the collection env's).
+
+    :raises DatasetError: for an ``eval_env`` whose spec cannot be stored
+    """
+    spec, problem = gym_env.spec, None
+    if spec is None:
+        problem = "it was not built with gym.make"
+    elif (reason := _spec_problem(spec)) is not None:
+        spec, problem = None, f"its spec cannot be stored: {reason}"
+    if problem is not None:
+        warnings.warn(
+            f"The environment has no storable spec ({problem}): the dataset cannot recover it. Build the env with "
+            "gym.make(env_id) from an id registered with a string entry point, wrapped only in gymnasium "
+            "wrappers (or ones inheriting gymnasium.utils.RecordConstructorArgs), to store its spec.",
+            UserWarning,
+            stacklevel=3,
+        )
+    if eval_env is None:
+        return spec, None
+    what = f"eval_env={eval_env!r}"
+    if isinstance(eval_env, str):
+        try:
+            eval_spec = gym.spec(eval_env)
+        except gym.error.Error as error:
+            raise DatasetError(f"{what}: {error}. Pass a registered env id, an EnvSpec or a gym.make'd env.") from None
+    elif isinstance(eval_env, EnvSpec):
+        eval_spec = eval_env
+    elif isinstance(eval_env, gym.Env):
+        eval_spec = eval_env.spec
+        if eval_spec is None:
+            raise DatasetError(
+                f"{what} has no spec (it was not built with gym.make), so it cannot be stored as the dataset's "
+                "evaluation env. Pass gym.make(env_id, ...), its EnvSpec or its id."
+            )
+    else:
+        raise DatasetError(f"eval_env must be an env id, an EnvSpec or a gymnasium Env, got {type(eval_env).__name__}.")
+    if (reason := _spec_problem(eval_spec)) is not None:
+        raise DatasetError(
+            f"{what}: its spec cannot be stored as the dataset's evaluation env ({reason}). Register the env with "
+            "a string entry point and wrap it only in gymnasium wrappers (or ones inheriting "
+            "gymnasium.utils.RecordConstructorArgs)."
+        )
+    return spec, eval_spec
+
+
+def _copy_obs(obs: Any) -> Any:
+    """A copy of one observation (array or dict of arrays): an env may reuse and update its arrays in place."""
+    if isinstance(obs, Mapping):
+        return {key: _copy_obs(value) for key, value in obs.items()}
+    return np.array(obs, copy=True)
+
+
 def _stack_obs(observations: list[Any]) -> Any:
     """Stack a list of observations (arrays or dicts of arrays) into ``(T + 1, ...)`` arrays."""
     first = observations[0]
@@ -155,7 +227,9 @@ def collect_dataset(
         with ``seed``)
     :param dataset_id: new Minari id, e.g. ``"d4rl-local/hopper/medium-v0"``
     :param n_steps: number of environment steps to record
-    :param seed: seed of the first episode reset (and of the random policy)
+    :param seed: seed of the first episode reset (and of the random policy). It does not seed an SB3
+        model's own sampling (``deterministic=False``): call
+        ``stable_baselines3.common.utils.set_random_seed(seed)`` first for a reproducible stochastic policy.
     :param deterministic: passed to ``policy.predict``
     :param ref_min_score: reference random-policy return (both or neither, see module docstring)
     :param ref_max_score: reference expert return
@@ -169,24 +243,20 @@ def collect_dataset(
     """
     if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
         raise DatasetError(f"n_steps must be a positive int, got {n_steps!r}.")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise DatasetError(f"seed must be an int (episode i is reset with seed + i), got {seed!r}.")
     check_ref_scores(ref_min_score, ref_max_score)
     check_new_dataset_id(dataset_id, overwrite)
     gym_env = _make_env(env)
     action_space = check_action_space(gym_env.action_space)
     flatten_space(gym_env.observation_space)
-    if gym_env.spec is None:
-        warnings.warn(
-            "The environment has no spec (it was not built with gym.make): the dataset cannot recover it. "
-            "Build the env with gym.make(env_id) to store its spec.",
-            UserWarning,
-            stacklevel=2,
-        )
+    env_spec, eval_spec = _specs_to_store(gym_env, eval_env)  # before collecting: a bad spec fails in seconds
     actor = _make_actor(policy, action_space, deterministic, seed)
 
     episodes: list[EpisodeBuffer] = []
     episode_seed = seed
     obs, _ = gym_env.reset(seed=episode_seed)
-    ep_obs, ep_act, ep_rew, ep_term, ep_trunc = [obs], [], [], [], []
+    ep_obs, ep_act, ep_rew, ep_term, ep_trunc = [_copy_obs(obs)], [], [], [], []
 
     def close_episode() -> None:
         episodes.append(
@@ -222,7 +292,7 @@ def collect_dataset(
         obs, reward, terminated, truncated, _ = gym_env.step(action)
         if isinstance(actor, _ModelActor):
             actor.observe(reward)
-        ep_obs.append(obs)
+        ep_obs.append(_copy_obs(obs))
         ep_act.append(action)
         ep_rew.append(float(reward))
         ep_term.append(bool(terminated))
@@ -234,7 +304,7 @@ def collect_dataset(
                 obs, _ = gym_env.reset(seed=episode_seed)
                 if isinstance(actor, _ModelActor):
                     actor.new_episode()
-                ep_obs, ep_act, ep_rew, ep_term, ep_trunc = [obs], [], [], [], []
+                ep_obs, ep_act, ep_rew, ep_term, ep_trunc = [_copy_obs(obs)], [], [], [], []
             else:
                 ep_act = []
     if ep_act:  # trailing unfinished episode: keep it, truncated
@@ -244,10 +314,10 @@ def collect_dataset(
     return write_dataset(
         dataset_id,
         episodes,
-        env=gym_env.spec if gym_env.spec is not None else gym_env,
+        env=env_spec,
         observation_space=gym_env.observation_space,
         action_space=action_space,
-        eval_env=eval_env,
+        eval_env=eval_spec,
         ref_min_score=ref_min_score,
         ref_max_score=ref_max_score,
         description=description,
@@ -443,6 +513,7 @@ def replay_buffer_to_minari(
     action_space = check_action_space(gym_env.action_space)
     observation_space = gym_env.observation_space
     flatten_space(observation_space)
+    env_spec, eval_spec = _specs_to_store(gym_env, eval_env)
     data = _load_replay_source(replay_buffer)
 
     obs, next_obs = data["observations"], data["next_observations"]
@@ -499,10 +570,10 @@ def replay_buffer_to_minari(
     return write_dataset(
         dataset_id,
         episodes,
-        env=gym_env.spec if gym_env.spec is not None else gym_env,
+        env=env_spec,
         observation_space=observation_space,
         action_space=action_space,
-        eval_env=eval_env,
+        eval_env=eval_spec,
         ref_min_score=ref_min_score,
         ref_max_score=ref_max_score,
         description=description,
