@@ -37,10 +37,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         args.steps, args.episodes, args.variants, batch, embed = 10_000, 10, list(VARIANTS), 2048, 128
     common = dict(batch_size=batch, seed=0, warmup_steps=max(1, args.steps // 10))
     if args.dataset is None:
-        from sb3_drdt3.quickstart import QUICKSTART_DATASET, build_quickstart_dataset
+        from sb3_drdt3.quickstart import EXAMPLES_DATASET, build_quickstart_dataset
 
-        build_quickstart_dataset(episodes_per_level=5)
-        args.dataset = QUICKSTART_DATASET
+        build_quickstart_dataset(EXAMPLES_DATASET, episodes_per_level=5)
+        args.dataset = EXAMPLES_DATASET
         common.update(return_scale=100.0, learning_rate=1e-3)
 
     scores = {}

@@ -35,10 +35,10 @@ def main(argv: list[str] | None = None) -> list:
         low, high = 0.0, 1000.0
     else:
         from sb3_drdt3.data import load_trajectories
-        from sb3_drdt3.quickstart import QUICKSTART_DATASET, build_quickstart_dataset
+        from sb3_drdt3.quickstart import EXAMPLES_DATASET, build_quickstart_dataset
 
-        build_quickstart_dataset(episodes_per_level=5)
-        buffer = load_trajectories(QUICKSTART_DATASET)
+        build_quickstart_dataset(EXAMPLES_DATASET, episodes_per_level=5)
+        buffer = load_trajectories(EXAMPLES_DATASET)
         low, high = float(buffer.episode_returns.min()), float(buffer.episode_returns.max())
         model = DRDT3(
             "MlpSeqPolicy", args.env, dataset=buffer, batch_size=128, return_scale=100.0, seed=0,

@@ -29,6 +29,9 @@ import numpy as np
 
 QUICKSTART_ENV = "InvertedPendulum-v5"
 QUICKSTART_DATASET = "sb3_drdt3/invertedpendulum/mixed-v0"
+#: The examples' smaller build of the same data (5 episodes per level), under its own id so that it never
+#: replaces the quickstart's 40-episode dataset in the local store.
+EXAMPLES_DATASET = "sb3_drdt3/invertedpendulum/mixed-small-v0"
 # Per-episode action-noise levels (standard deviation; None = uniform random actions), one level
 # per quarter of the episodes.
 NOISE_LEVELS = (0.5, 1.0, 1.5, None)
@@ -63,12 +66,25 @@ def build_quickstart_dataset(
 
     Reference scores: the random level's mean return (0) and the controller's return, 1000 (100).
     """
-    import gymnasium as gym
     import minari
+
+    parts: list[str] = []
+    try:
+        return _build_from_parts(dataset_id, episodes_per_level, seed, parts)
+    finally:  # the parts are scaffolding: never left in the user's store, even after an interrupt
+        listed = set(minari.list_local_datasets())
+        with contextlib.redirect_stdout(io.StringIO()):  # Minari prints "Dataset ... deleted!" per part
+            for part in parts:
+                if part in listed:
+                    minari.delete_dataset(part)
+
+
+def _build_from_parts(dataset_id: str, episodes_per_level: int, seed: int, parts: list[str]):
+    """:func:`build_quickstart_dataset`'s work; every part dataset it writes is appended to ``parts``."""
+    import gymnasium as gym
 
     from sb3_drdt3.data import collect_dataset, concatenate_datasets, load_trajectories
 
-    parts = []
     for level, noise in enumerate(NOISE_LEVELS):
         policy = NoisyController(noise, seed + level)
         # Exactly episodes_per_level whole episodes: measure their length with the same seeds first.
@@ -86,15 +102,11 @@ def build_quickstart_dataset(
         )
         parts.append(part_id)
     random_mean = float(np.mean(load_trajectories(parts[-1]).episode_returns))
-    dataset = concatenate_datasets(
+    return concatenate_datasets(
         parts, dataset_id, ref_min_score=random_mean, ref_max_score=CONTROLLER_RETURN, overwrite=True,
         description=f"{QUICKSTART_ENV}, linear balancing controller with per-episode action noise "
         f"{NOISE_LEVELS} (None: uniform random), one level per quarter of the episodes.",
     )
-    with contextlib.redirect_stdout(io.StringIO()):  # Minari prints "Dataset ... deleted!" per part
-        for part in parts:
-            minari.delete_dataset(part)
-    return dataset
 
 
 def quickstart_warmup(steps: int) -> int:
@@ -107,8 +119,18 @@ def _ensure_minari_dataset(dataset_id: str) -> None:
 
     if dataset_id in minari.list_local_datasets():
         return
+    from sb3_drdt3.data import DatasetError
+
     print(f"Downloading {dataset_id} through Minari (needs network) ...")
-    minari.load_dataset(dataset_id, download=True)
+    try:
+        minari.load_dataset(dataset_id, download=True)
+    except Exception as error:  # no network, an unknown id, a server error: Minari raises many kinds
+        raise DatasetError(
+            f"{dataset_id!r} is not in the local Minari store ({minari.storage.get_dataset_path()}) and could not "
+            f"be downloaded ({type(error).__name__}: {error}). Check the id and the network, or build the "
+            "dataset locally (benchmarks/make_datasets.py builds D4RL-style Hopper datasets; "
+            "`python -m sb3_drdt3 quickstart` without --dataset uses one it builds itself)."
+        ) from error
 
 
 def run_quickstart(
@@ -142,7 +164,6 @@ def run_quickstart(
     from sb3_drdt3.evaluation import evaluate
 
     out = Path(output)
-    out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     commit, load_before = _commit(), os.getloadavg()
     if dataset is None:
@@ -164,6 +185,7 @@ def run_quickstart(
         policy_kwargs = {}
     buffer = load_trajectories(dataset, seed=seed)
     print(buffer)
+    out.mkdir(parents=True, exist_ok=True)  # once the data is there: a failed download leaves no folder
     env_factory = (lambda: __import__("gymnasium").make(env_id)) if env_id else (lambda: buffer.make_env())
 
     rows: dict[str, dict[str, float]] = {}

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import minari
 import numpy as np
 import pytest
 
@@ -84,8 +85,42 @@ def test_evaluate_target_returns_example(minari_tmp, tmp_path):
     )
     assert [r.target_return for r in results] == [10, 500]
     assert (tmp_path / "t.png").exists()
+    from sb3_drdt3.quickstart import EXAMPLES_DATASET
+
+    assert set(minari.list_local_datasets()) == {EXAMPLES_DATASET}
 
 
 def test_ablations_example(minari_tmp):
+    from sb3_drdt3.quickstart import EXAMPLES_DATASET, QUICKSTART_DATASET
+
     scores = load_example("ablations").main(["--steps", "5", "--episodes", "1"])
     assert set(scores) == {"DT", "DT3", "DRDT3"} and all(np.isfinite(list(scores.values())))
+    # the examples' smaller build never replaces the quickstart's dataset
+    assert set(minari.list_local_datasets()) == {EXAMPLES_DATASET} != {QUICKSTART_DATASET}
+
+
+def test_quickstart_build_leaves_no_part_datasets_after_an_interrupt(minari_tmp, monkeypatch):
+    import sb3_drdt3.data
+    from sb3_drdt3.quickstart import build_quickstart_dataset
+
+    def interrupted(*args, **kwargs):
+        assert len(minari.list_local_datasets()) == 4  # the four noise levels' parts exist at this point
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(sb3_drdt3.data, "concatenate_datasets", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build_quickstart_dataset(episodes_per_level=1)
+    assert minari.list_local_datasets() == {}
+
+
+def test_quickstart_on_a_dataset_it_cannot_get_says_so(minari_tmp, tmp_path, monkeypatch):
+    from sb3_drdt3.data import DatasetError
+    from sb3_drdt3.quickstart import run_quickstart
+
+    def offline(*args, **kwargs):
+        raise ConnectionError("no route to host")
+
+    monkeypatch.setattr(minari, "load_dataset", offline)
+    with pytest.raises(DatasetError, match=r"'none/such/data-v0' is not in the local Minari store .* \(ConnectionError: no route to host\)"):
+        run_quickstart(dataset="none/such/data-v0", output=str(tmp_path / "qs"), steps=5)
+    assert not (tmp_path / "qs").exists()
