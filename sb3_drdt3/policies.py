@@ -383,7 +383,7 @@ class SeqPolicy(BasePolicy):
         """
         return seq_context.advance_context(
             context, observations, episode_start, rewards, float(self.target_return.item()),
-            check_rewards=_next_returns_to_go, missing_rewards=_MISSING_REWARDS,
+            missing_rewards=_MISSING_REWARDS,
         )
 
     def predict(  # type: ignore[override]
@@ -533,8 +533,10 @@ def acting_threads(device: th.device, n_envs: int):
 
 
 # ---------------------------------------------------------------------- input checks of predict
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
-_CONTEXT_FIELDS = ("states", "actions", "returns_to_go", "timesteps", "lengths")
+# (the checks a torch-free runtime shares live in sb3_drdt3.context)
+_real_array = seq_context.real_array
+_episode_start_flags = seq_context.episode_start_flags
+_checked_context = seq_context.checked_context
 
 
 _MISSING_REWARDS = (
@@ -543,23 +545,6 @@ _MISSING_REWARDS = (
     "(EvalCallback envs and the model's own env are wrapped for you), or pass "
     "`rewards=` to `model.predict` in a hand-written loop."
 )
-
-
-def _real_array(value: Any, what: str) -> np.ndarray:
-    """``value`` as a numpy array of real numbers (bool, int or float).
-
-    :raises TypeError: ``None``, strings, objects, complex numbers...
-    :raises ValueError: a ragged nested list.
-    """
-    if value is None or isinstance(value, (str, bytes, Mapping)):
-        raise TypeError(f"{what} must be a numeric array, got {type(value).__name__}.")
-    try:
-        array = np.asarray(value)
-    except (ValueError, TypeError, RuntimeError) as error:
-        raise ValueError(f"{what} cannot be read as a numeric array ({error}). Pass a numpy array.") from None
-    if array.dtype.kind not in "biuf":
-        raise TypeError(f"{what} has dtype {array.dtype}: pass real numbers (a float array).")
-    return array
 
 
 def _numeric_observation(observation: Any, space: spaces.Space, what: str = "observation") -> Any:
@@ -641,114 +626,6 @@ def _mid_episode(rewards: Any, episode_start: Any, n_envs: int) -> bool:
             return bool(np.any((rewards != 0) & ~starts.astype(bool)))
     except (TypeError, ValueError):  # (bad inputs get their own errors below)
         return False
-
-
-def _episode_start_flags(episode_start: Any, n_envs: int) -> np.ndarray:
-    """``episode_start`` as ``(n_envs,)`` bool (``None``: all False).
-
-    :raises ValueError: a length other than ``n_envs`` or values other than booleans / 0 / 1.
-    """
-    if episode_start is None:
-        return np.zeros(n_envs, dtype=bool)
-    array = _real_array(episode_start, "episode_start")
-    flags = array.reshape(-1)
-    if flags.size != n_envs:
-        raise ValueError(
-            f"episode_start has {flags.size} value(s) (shape {array.shape}) for {n_envs} env(s): pass one "
-            f"flag per env, shape ({n_envs},), True where an episode starts. A single flag is never "
-            "broadcast to several envs."
-        )
-    if flags.dtype != np.bool_ and not np.isin(flags, (0, 1)).all():
-        raise ValueError(f"episode_start must hold booleans (or 0/1), got {flags[:8]}.")
-    return flags.astype(bool)
-
-
-def _checked_rewards(rewards: Any, fresh: np.ndarray, last_rtg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Check the previous rewards ``(n_envs,)`` and compute the continuing rows' return-to-go.
-
-    :param fresh: ``(n_envs,)`` rows that start an episode (their reward is ignored).
-    :param last_rtg: ``(n_envs,)`` float64 newest return-to-go of every row.
-    :return: the rewards as float64 (0 in fresh rows) and ``last_rtg - rewards`` ``(n_envs,)``.
-    :raises ValueError: a wrong length, or for a continuing row a non-finite reward or a return-to-go
-        beyond float32's range.
-    """
-    n_envs = len(fresh)
-    array = _real_array(rewards, "rewards")
-    values = array.reshape(-1).astype(np.float64)
-    if values.size != n_envs:
-        raise ValueError(
-            f"rewards has {values.size} value(s) (shape {array.shape}) for {n_envs} env(s): pass the "
-            f"previous step's reward of every env, shape ({n_envs},). A single reward is never broadcast "
-            "to several envs (each env's return-to-go needs its own)."
-        )
-    values = np.where(fresh, 0.0, values)
-    bad = np.flatnonzero(~np.isfinite(values))
-    if bad.size:
-        listing = ", ".join(f"env {int(i)}: {values[i]}" for i in bad[:8])
-        raise ValueError(
-            f"Non-finite reward ({listing}). It would make the return-to-go of the rest of the episode "
-            "non-finite, so it was not used. Fix the environment's rewards (or pass finite rewards=)."
-        )
-    next_rtg = last_rtg - values
-    bad = np.flatnonzero(np.abs(next_rtg) > _FLOAT32_MAX)
-    if bad.size:
-        listing = ", ".join(f"env {int(i)}: reward {values[i]:.3g}" for i in bad[:8])
-        raise ValueError(
-            f"The return-to-go leaves float32's range ({listing}): such rewards cannot be conditioned on. "
-            "Scale the rewards down (and the target return with them)."
-        )
-    return values, next_rtg
-
-
-def _next_returns_to_go(rewards: Any, fresh: np.ndarray, last_rtg: np.ndarray) -> np.ndarray:
-    """:func:`_checked_rewards` as the :data:`sb3_drdt3.context.RewardCheck` of ``advance_context``."""
-    return _checked_rewards(rewards, fresh, last_rtg)[1]
-
-
-def _checked_context(state: Any, n_envs: int, k: int, obs_dim: int, act_dim: int) -> SeqContext:
-    """``state`` as a :class:`SeqContext` of ``n_envs`` rows for a model with these sizes.
-
-    :raises TypeError: not the 5-array context this policy's ``predict`` returns.
-    :raises ValueError: a context of another model (K, observation or action size), of another
-        number of envs, or with impossible values.
-    """
-    fix = "pass the state returned by this model's predict, or state=None to start new episodes"
-    if not isinstance(state, (tuple, list)) or len(state) != len(_CONTEXT_FIELDS):
-        size = f" of {len(state)}" if isinstance(state, (tuple, list)) else ""
-        raise TypeError(
-            f"state is a {type(state).__name__}{size}, not a DRDT3 context (a SeqContext of 5 arrays "
-            f"{list(_CONTEXT_FIELDS)}; an RNN state of another algorithm does not fit): {fix}."
-        )
-    arrays = [_real_array(value, f"state.{name}") for name, value in zip(_CONTEXT_FIELDS, state)]
-    lengths = arrays[4]
-    if lengths.ndim != 1:
-        raise ValueError(f"state.lengths has shape {lengths.shape}, expected (n_envs,): {fix}.")
-    if lengths.shape[0] != n_envs:
-        raise ValueError(
-            f"The context holds {lengths.shape[0]} envs but the observation has {n_envs}: "
-            "pass state=None when the number of envs changes."
-        )
-    expected = {
-        "states": (n_envs, k, obs_dim),
-        "actions": (n_envs, k, act_dim),
-        "returns_to_go": (n_envs, k),
-        "timesteps": (n_envs, k),
-    }
-    for name, array in zip(_CONTEXT_FIELDS, arrays):
-        if name in expected and array.shape != expected[name]:
-            raise ValueError(
-                f"state.{name} has shape {array.shape} but this model keeps {expected[name]} (n_envs, "
-                f"K={k}, obs_dim={obs_dim}, act_dim={act_dim}): the state comes from another model. {fix[0].upper()}{fix[1:]}."
-            )
-    states, actions, rtg = (a.astype(np.float32, copy=False) for a in arrays[:3])
-    if arrays[3].dtype.kind not in "iu" or lengths.dtype.kind not in "iu":
-        raise ValueError(f"state.timesteps and state.lengths must be integer arrays: {fix}.")
-    timesteps, lengths = arrays[3].astype(np.int64, copy=False), lengths.astype(np.int64, copy=False)
-    if not (np.isfinite(states).all() and np.isfinite(actions).all() and np.isfinite(rtg).all()):
-        raise ValueError(f"state holds non-finite values (it was modified outside predict): {fix}.")
-    if (lengths < 0).any() or (lengths > k).any() or (timesteps < 0).any():
-        raise ValueError(f"state.lengths must lie in [0, {k}] and state.timesteps be >= 0: {fix}.")
-    return SeqContext(states, actions, rtg, timesteps, lengths)
 
 
 def _check_finite_actions(policy: SeqPolicy, scaled: np.ndarray, context: SeqContext) -> None:

@@ -378,6 +378,12 @@ def test_export_errors(drdt3: DRDT3, drdt3_onnx: Path, monkeypatch: pytest.Monke
         export_onnx(untrained, tmp_path / "x.onnx")
     with pytest.raises(TypeError, match="DRDT3 / DT3 / DT"):
         export_onnx(th.nn.Linear(2, 2), tmp_path / "x.onnx")
+    # statistics but no target return: it exports (the runtime can set one) but says its episodes start at 0
+    untrained.policy.set_statistics(np.zeros(4), np.ones(4))  # (InvertedPendulum: 4-D observations)
+    assert untrained.target_return is None
+    with pytest.warns(UserWarning, match="no target return"):
+        export_onnx(untrained, tmp_path / "no_target.onnx", check=False)
+    assert OnnxSeqPolicy(tmp_path / "no_target.onnx").metadata["target_return"] == 0.0
     # the post-export check: a graph that does not act like the torch policy is refused and removed
     from sb3_drdt3.export._export import ActingStep, _check_graph
 
@@ -409,9 +415,9 @@ def test_runtime_errors(drdt3_onnx: Path, monkeypatch: pytest.MonkeyPatch, tmp_p
     _, state = policy.predict(obs, None, None, deterministic=True)
     with pytest.raises(ValueError, match="holds 2 envs but the observation has 3"):
         policy.predict(np.zeros((3, 4)), state, deterministic=True, rewards=np.zeros(3))
-    with pytest.raises(ValueError, match=r"state.states has shape \(2, 4, 3\), expected \(2, 4, 4\)"):
+    with pytest.raises(ValueError, match=r"state.states has shape \(2, 4, 3\) but this model keeps \(2, 4, 4\)"):
         policy.predict(obs, (np.zeros((2, 4, 3), np.float32), *state[1:]), deterministic=True, rewards=np.zeros(2))
-    with pytest.raises(TypeError, match="state must be the context"):
+    with pytest.raises(TypeError, match="state is a str, not a DRDT3 context"):
         policy.predict(obs, "state", deterministic=True)
     with pytest.raises(RuntimeError, match="rewards="):
         policy.predict(obs, state, np.zeros(2, bool), deterministic=True)
@@ -421,8 +427,26 @@ def test_runtime_errors(drdt3_onnx: Path, monkeypatch: pytest.MonkeyPatch, tmp_p
         policy.predict((obs[0], {}), deterministic=True)
     with pytest.raises(ValueError, match="non-finite"):
         policy.predict(np.full((2, 4), np.nan), deterministic=True)
-    with pytest.raises(ValueError, match="non-finite"):
+    with pytest.raises(ValueError, match="Non-finite reward"):
         policy.predict(obs, state, np.zeros(2, bool), deterministic=True, rewards=np.array([1.0, np.inf]))
+    # the torch policy's checks, shared (sb3_drdt3.context): nothing is coerced silently
+    with pytest.raises(ValueError, match="leaves float32's range"):
+        policy.predict(obs, state, np.zeros(2, bool), deterministic=True, rewards=np.array([1.0, 1e39]))
+    with pytest.raises(ValueError, match=r"episode_start must hold booleans \(or 0/1\)"):
+        policy.predict(obs, state, np.array([2, 0.5]), deterministic=True, rewards=np.zeros(2))
+    with pytest.raises(TypeError, match="has dtype complex128"):
+        policy.predict(obs.astype(complex), deterministic=True)
+    with pytest.raises(ValueError, match=r"state.lengths must lie in \[0, 4\]"):
+        policy.predict(obs, (*state[:4], np.array([9, -3])), deterministic=True, rewards=np.zeros(2))
+    with pytest.raises(ValueError, match="must be integer arrays"):
+        policy.predict(obs, (*state[:3], state[3].astype(float) + 0.7, state[4]), deterministic=True, rewards=np.zeros(2))
+    with pytest.raises(ValueError, match="non-finite values"):
+        policy.predict(obs, (np.full_like(state[0], np.nan), *state[1:]), deterministic=True, rewards=np.zeros(2))
+    # an observation that overflows once normalised: refused, as in torch, and the state stays usable
+    with pytest.raises(ValueError, match=r"action is not finite for envs \[0\]"):
+        policy.predict(np.array([[3e38] * 4, [0.0] * 4]), state, np.zeros(2, bool), deterministic=True, rewards=np.zeros(2))
+    action, _ = policy.predict(obs, state, np.zeros(2, bool), deterministic=True, rewards=np.zeros(2))
+    assert np.isfinite(action).all()
     with pytest.raises(FileNotFoundError):
         OnnxSeqPolicy(tmp_path / "missing.onnx")
     node = onnx.helper.make_node("Identity", ["x"], ["y"])

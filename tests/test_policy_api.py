@@ -150,3 +150,21 @@ def test_predict_without_the_state_mid_episode_warns_once() -> None:
     assert warnings_of("state reset at an episode's end") == 0
     assert warnings_of("every step a start") == 0
     assert warnings_of("no state") == 1
+
+
+def test_advance_context_takes_0_1_flags_as_booleans_and_refuses_other_values() -> None:
+    """The public context step (torch policy and ONNX runtime alike): an int 0/1 episode_start resets only
+    its own row, as the bool flags do (numpy would index rows 1 and 0 with an int array)."""
+    policy = make_policy()  # K = 3, target return -50
+    context = policy.initial_context(2)
+    for t in range(3):  # two rows three steps into their episodes
+        context = policy.advance_context(context, np.full((2, 3), float(t)), np.array([t == 0] * 2), np.ones(2))
+    by_bool = policy.advance_context(context, np.full((2, 3), 9.0), np.array([True, False]), np.array([1.0, 2.0]))
+    by_int = policy.advance_context(context, np.full((2, 3), 9.0), np.array([1, 0]), np.array([1.0, 2.0]))
+    for a, b in zip(by_bool, by_int):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(by_int.lengths, [1, 3])  # row 0 restarts, row 1 keeps its 3 steps
+    np.testing.assert_array_equal(by_int.returns_to_go, [[0, 0, -50], [-51, -52, -54]])
+    np.testing.assert_array_equal(by_int.states[1, :, 0], [1, 2, 9])
+    with pytest.raises(ValueError, match=r"booleans \(or 0/1\)"):
+        policy.advance_context(context, np.zeros((2, 3)), np.array([2, 0]), np.ones(2))

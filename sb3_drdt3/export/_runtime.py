@@ -63,9 +63,25 @@ from typing import Any
 import numpy as np
 
 try:
-    from sb3_drdt3.context import SeqContext, advance_context, initial_context, window_mask
+    from sb3_drdt3.context import (
+        SeqContext,
+        advance_context,
+        checked_context,
+        episode_start_flags,
+        initial_context,
+        real_array,
+        window_mask,
+    )
 except ImportError:  # copied next to context.py, without the package (see the module docstring)
-    from context import SeqContext, advance_context, initial_context, window_mask  # type: ignore[no-redef]
+    from context import (  # type: ignore[no-redef]
+        SeqContext,
+        advance_context,
+        checked_context,
+        episode_start_flags,
+        initial_context,
+        real_array,
+        window_mask,
+    )
 
 #: Key of the JSON metadata document in the ONNX file's ``metadata_props``.
 METADATA_KEY = "sb3_drdt3"
@@ -245,8 +261,8 @@ class OnnxSeqPolicy:
             value: Any = observation
             for k in key:
                 value = value[k]
-            arr = np.asarray(value)
             name = "".join(f"[{k!r}]" for k in key)
+            arr = real_array(value, f"Observation{name}")
             if arr.shape == shape:
                 parts.append(arr.reshape(1, -1))
                 batched_flags.append(False)
@@ -266,33 +282,9 @@ class OnnxSeqPolicy:
         return np.concatenate(parts, axis=1).astype(np.float32, copy=False), batched_flags[0]
 
     def _checked_context(self, state: Any, n_envs: int) -> OnnxContext:
-        """``state`` (the 5 arrays a previous ``predict`` returned) as a context of ``n_envs`` rows."""
-        if not isinstance(state, tuple) or len(state) != len(OnnxContext._fields):
-            raise TypeError(
-                f"state must be the context a previous predict returned (5 arrays: {OnnxContext._fields}), "
-                f"got {type(state).__name__}. Pass state=None at the start."
-            )
-        k = self.context_len
-        expected = {
-            "states": ((n_envs, k, self.obs_dim), np.float32),
-            "actions": ((n_envs, k, self.act_dim), np.float32),
-            "returns_to_go": ((n_envs, k), np.float32),
-            "timesteps": ((n_envs, k), np.int64),
-            "lengths": ((n_envs,), np.int64),
-        }
-        arrays = [np.asarray(a) for a in state]
-        if arrays[4].ndim == 1 and arrays[4].shape[0] != n_envs:
-            raise ValueError(
-                f"The context holds {arrays[4].shape[0]} envs but the observation has {n_envs}: "
-                "pass state=None when the number of envs changes."
-            )
-        for (name, (shape, _)), array in zip(expected.items(), arrays):
-            if array.shape != shape:
-                raise ValueError(
-                    f"state.{name} has shape {array.shape}, expected {shape}: the state comes from another "
-                    "model or number of envs; pass state=None to start afresh."
-                )
-        return OnnxContext(*(a.astype(dtype, copy=False) for a, (_, dtype) in zip(arrays, expected.values())))
+        """``state`` (the 5 arrays a previous ``predict`` returned) as a context of ``n_envs`` rows
+        (:func:`sb3_drdt3.context.checked_context`: the torch policy's checks)."""
+        return checked_context(state, n_envs, self.context_len, self.obs_dim, self.act_dim)
 
     # ------------------------------------------------------------------ acting
     def act(self, context: OnnxContext, deterministic: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -350,15 +342,18 @@ class OnnxSeqPolicy:
         if bad.size:
             raise ValueError(f"The observation of envs {bad.tolist()} has non-finite (NaN or inf) values.")
         context = self._checked_context(state, n_envs) if state is not None else self.initial_context(n_envs)
-        if episode_start is None:
-            episode_start = np.zeros(n_envs, dtype=bool)
-        episode_start = np.asarray(episode_start, dtype=bool).reshape(-1)
-        if episode_start.shape[0] != n_envs:
-            raise ValueError(f"episode_start has {episode_start.shape[0]} entries for {n_envs} envs.")
+        episode_start = episode_start_flags(episode_start, n_envs)
         context = self.advance_context(context, obs, episode_start, rewards)
         if deterministic is None:
             deterministic = not self.stochastic_graph
         action, scaled = self.act(context, deterministic)
+        bad = np.flatnonzero(~np.isfinite(scaled).all(axis=1))
+        if bad.size:  # as the torch policy: nothing of this call enters the context
+            raise ValueError(
+                f"The exported policy's action is not finite for envs {bad[:8].tolist()}: their inputs (observations, "
+                "return-to-go) lie so far outside the dataset's range that the network overflows in float32 (or "
+                "the exported weights are not finite). Check the observations and rewards of those envs."
+            )
         context.actions[:, -1] = scaled
         actions = action.reshape((-1, *self.action_shape))
         if not vectorized:
