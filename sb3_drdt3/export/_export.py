@@ -177,6 +177,14 @@ def _policy_of(model: Any) -> SeqPolicy:
             "graph could not normalise states: train the model first (model.learn), or call "
             "model.policy.set_statistics(obs_mean, obs_std) and model.set_target_return(...)."
         )
+    if policy is not model and getattr(model, "target_return", 0.0) is None:
+        warnings.warn(
+            "The model has no target return (model.target_return is None), so the exported graph's episodes start "
+            "from a return-to-go of 0. Set model.target_return (or rtg_scale_factor with target_return=None, then "
+            "learn) before exporting, or call OnnxSeqPolicy(path).set_target_return(...) where it runs.",
+            UserWarning,
+            stacklevel=3,
+        )
     return policy
 
 
