@@ -370,6 +370,24 @@ def test_runtime_imports_neither_torch_nor_sb3(drdt3: DRDT3, drdt3_onnx: Path, t
         expected.append(action)
     np.testing.assert_allclose(np.load(tmp_path / "actions.npy"), np.array(expected), rtol=0, atol=ATOL)
 
+    # The README's copy-alone mode: _runtime.py and context.py in one folder, sb3_drdt3 not importable.
+    import shutil
+
+    import sb3_drdt3.context
+    import sb3_drdt3.export._runtime
+
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    for module in (sb3_drdt3.export._runtime, sb3_drdt3.context):
+        shutil.copy(module.__file__, alone)
+    script = script.replace("import sys\n", f"import sys\nsys.modules['sb3_drdt3'] = None\nsys.path.insert(0, {str(alone)!r})\n", 1)
+    script = script.replace("from sb3_drdt3.export import OnnxSeqPolicy", "from _runtime import OnnxSeqPolicy")
+    script = script.replace("actions.npy", "actions_alone.npy")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "HEAVY []" in result.stdout, result.stdout
+    np.testing.assert_allclose(np.load(tmp_path / "actions_alone.npy"), np.array(expected), rtol=0, atol=ATOL)
+
 
 # ---------------------------------------------------------------------- errors
 def test_export_errors(drdt3: DRDT3, drdt3_onnx: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -63,25 +63,15 @@ from typing import Any
 import numpy as np
 
 try:
-    from sb3_drdt3.context import (
-        SeqContext,
-        advance_context,
-        checked_context,
-        episode_start_flags,
-        initial_context,
-        real_array,
-        window_mask,
-    )
+    from sb3_drdt3 import context as _context
 except ImportError:  # copied next to context.py, without the package (see the module docstring)
-    from context import (  # type: ignore[no-redef]
-        SeqContext,
-        advance_context,
-        checked_context,
-        episode_start_flags,
-        initial_context,
-        real_array,
-        window_mask,
-    )
+    import context as _context  # type: ignore[no-redef]
+
+SeqContext = _context.SeqContext
+advance_context, checked_context, initial_context = (
+    _context.advance_context, _context.checked_context, _context.initial_context
+)
+episode_start_flags, real_array, window_mask = _context.episode_start_flags, _context.real_array, _context.window_mask
 
 #: Key of the JSON metadata document in the ONNX file's ``metadata_props``.
 METADATA_KEY = "sb3_drdt3"
