@@ -216,7 +216,7 @@ def advance_context(
         rewards of rows that start an episode are ignored), or ``None`` when every row starts one.
     :param target_return: the return-to-go a fresh row starts from.
     :param check_rewards: checks ``rewards`` and computes the continuing rows' return-to-go
-        (:func:`next_returns_to_go` by default; the torch policy passes its stricter check).
+        (:func:`next_returns_to_go` by default, which the torch policy and the ONNX runtime both use).
     :param missing_rewards: the ``RuntimeError``'s message when ``rewards`` is ``None`` but a row continues.
     :return: the new context; the newest action slot holds a zero placeholder.
     """

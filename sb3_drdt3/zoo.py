@@ -37,9 +37,11 @@ zoo keys:
 * ``eval_maze: data | eval_spec``: which env the evaluation envs (EvalCallback, enjoy) use, read from
   the dataset's metadata (with or without ``env_from_dataset``, which decides the training env only).
   ``data``: the env the data was collected in (for AntMaze, the data's maze layout: the one D4RL's
-  and CORL's published numbers evaluate on); ``eval_spec`` (the default): the dataset's
-  ``eval_env_spec`` (Minari's, for umaze D4RL's rotated "eval" maze), else the YAML's
-  ``eval_env_kwargs``. ``--eval-env-kwargs`` overrides both.
+  and CORL's published numbers evaluate on); ``eval_spec``: the dataset's ``eval_env_spec``
+  (Minari's, for umaze D4RL's rotated "eval" maze), else the YAML's ``eval_env_kwargs``. Without
+  ``eval_maze``: ``eval_spec`` with ``env_from_dataset``; without either key the dataset's metadata is
+  not read (rl-zoo's rule: ``eval_env_kwargs``, else ``env_kwargs``). ``--eval-env-kwargs`` overrides
+  all of these.
 
 The choice made is recorded in the run's ``config.yml``: ``env_kwargs`` and ``eval_env_kwargs`` as
 used, ``eval_maze``, and ``dataset_envs`` (where each env came from and the reference scores); see
@@ -161,14 +163,14 @@ def _check_distribution(name: str, dist: Any) -> dict[str, Any] | list[Any]:
             )
         low, high = float(_number(name, dist["low"])), float(_number(name, dist["high"]))
         log = dist.get("log", False)
-        if not isinstance(log, bool):
+        if log not in (True, False):  # (0 and 1 too, as Optuna takes them)
             raise ValueError(f"search_space[{name!r}]: log must be true or false, got {log!r}.")
-        if not low < high or (log and low <= 0):
+        if not low <= high or (log and low <= 0):
             raise ValueError(
-                f"search_space[{name!r}]: needs low < high{' and low > 0 (log: true)' if log else ''}, got "
+                f"search_space[{name!r}]: needs low <= high{' and low > 0 (log: true)' if log else ''}, got "
                 f"low={low}, high={high}."
             )
-        return {"low": low, "high": high, "log": log}
+        return {"low": low, "high": high, "log": bool(log)}
     if isinstance(dist, (list, tuple)):
         if not dist:
             raise ValueError(f"search_space[{name!r}] is an empty list: give at least one choice, or null to keep the YAML value.")
@@ -277,7 +279,7 @@ def _merge_policy_kwargs(base: Any, update: dict[str, Any]) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- the dataset's env spec
 #: Values of the YAML key ``eval_maze``: evaluate on the env the data was collected in (``data``)
-#: or on the dataset's ``eval_env_spec`` (``eval_spec``, the default).
+#: or on the dataset's ``eval_env_spec`` (``eval_spec``, the default with ``env_from_dataset``).
 EVAL_MAZE_CHOICES: tuple[str, ...] = ("data", "eval_spec")
 # Zoo keys read by resolve_envs, removed before the constructor sees the hyperparameters.
 _ENV_KEYS = ("env_from_dataset", "eval_maze", "dataset_envs")
@@ -568,7 +570,8 @@ class OfflineExperimentManager(ExperimentManager):
             return super()._preprocess_hyperparams(hyperparams)
         hyperparams = dict(hyperparams)
         # Training / evaluation env kwargs: the dataset's specs (env_from_dataset), eval_maze, the YAML's.
-        resolved = resolve_envs(hyperparams, self.env_name.gym_id, getattr(self.args, "env_kwargs", None))
+        # self.env_kwargs: the constructor's (rl-zoo's train passes --env-kwargs), restored by read_hyperparameters
+        resolved = resolve_envs(hyperparams, self.env_name.gym_id, self.env_kwargs)
         self.resolved_envs = resolved
         for key in (*_ENV_KEYS, "eval_env_kwargs"):
             hyperparams.pop(key, None)

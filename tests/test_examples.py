@@ -96,7 +96,8 @@ def test_ablations_example(minari_tmp):
     scores = load_example("ablations").main(["--steps", "5", "--episodes", "1"])
     assert set(scores) == {"DT", "DT3", "DRDT3"} and all(np.isfinite(list(scores.values())))
     # the examples' smaller build never replaces the quickstart's dataset
-    assert set(minari.list_local_datasets()) == {EXAMPLES_DATASET} != {QUICKSTART_DATASET}
+    assert set(minari.list_local_datasets()) == {EXAMPLES_DATASET}
+    assert EXAMPLES_DATASET != QUICKSTART_DATASET
 
 
 def test_quickstart_build_leaves_no_part_datasets_after_an_interrupt(minari_tmp, monkeypatch):

@@ -298,6 +298,7 @@ def test_cli_env_kwargs_go_on_top_of_the_yaml_env_kwargs(pendulum_dataset: str, 
         entry["eval_env_kwargs"] = {"max_episode_steps": 30, "g": 5.0}
     config = write_yaml(tmp_path / "p.yml", "Pendulum-v1", entry)
     manager = make_manager(config, "Pendulum-v1", tmp_path, cli_env_kwargs={"g": 7.0})
+    manager.args = argparse.Namespace()  # built in code: the constructor's env_kwargs alone count
     model, _ = manager.setup_experiment()
     model._init_callback(manager.callbacks)
     (eval_callback,) = [cb for cb in manager.callbacks if isinstance(cb, EvalCallback)]
@@ -314,10 +315,13 @@ def test_search_space_entries_are_checked_and_yaml_numbers_read(pendulum_dataset
     params = zoo.sample_drdt3_params(optuna.create_study().ask(), 1, 1, {}, search_space=space)
     assert params["dt3_loss_coef"] in (0.1, 0.2) and 1e-5 <= params["learning_rate"] <= 1e-3
     assert zoo._search_space({"batch_size": ["64", 128]}, True)["batch_size"] == [64, 128]
+    # what Optuna itself takes: a one-point range, log as 0/1
+    one_point = {"learning_rate": {"low": 1e-4, "high": 1e-4, "log": 1}}
+    assert zoo._search_space(one_point, True)["learning_rate"] == {"low": 1e-4, "high": 1e-4, "log": True}
     for bad, match in [
         ({"learning_rate": {"low": 1e-5}}, "keys low, high"),
         ({"learning_rate": {"low": 1e-5, "high": 1e-3, "step": 1e-5}}, "keys low, high"),
-        ({"learning_rate": {"low": 1e-3, "high": 1e-5}}, "low < high"),
+        ({"learning_rate": {"low": 1e-3, "high": 1e-5}}, "low <= high"),
         ({"learning_rate": {"low": 0.0, "high": 1e-3, "log": True}}, "low > 0"),
         ({"learning_rate": {"low": 1e-5, "high": 1e-3, "log": "yes"}}, "log must be true or false"),
         ({"batch_size": []}, "empty list"),
