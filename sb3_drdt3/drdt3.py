@@ -147,7 +147,8 @@ class DRDT3(BaseAlgorithm):
         steps (:meth:`TrajectoryBuffer.sample`): ``"start"`` (Decision Transformer's sampling; the
         diffusion loss, which trains on the newest step only, then never sees an episode's first
         ``K - 1`` steps and sees its last one ``K`` times as often) or ``"end"`` (every step equally
-        often the newest, short windows at episode starts as when acting; not in the paper, unmeasured).
+        often the newest, short windows at episode starts as when acting; not in the paper, measured on
+        medium-replay in ``benchmarks/README.md``).
     :param precision: ``"fp32"`` or ``"bf16"``: run the training forward in bfloat16 autocast (AMX or
         AVX512-BF16 on recent Intel and AMD CPUs, tensor cores on CUDA). Master weights, optimizer state, the diffusion
         noise and the losses stay fp32. Falls back to fp32 with a warning where bf16 is unsupported.
