@@ -190,6 +190,8 @@ GRIDS: dict[str, dict] = {
         # session 14: end-aligned training windows (window_sampling="end"), on medium-replay first (many short
         # episodes, where the start-aligned bias is largest: 1445 episodes of 110 steps on average)
         *[("drdt3_end", _HMR, s) for s in (0, 1, 2)],
+        # session 16: a 4th seed, so that all four of DT's medium-replay seeds are paired
+        ("drdt3_end", _HMR, 3),
     ]),
 }
 
