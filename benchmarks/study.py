@@ -905,16 +905,17 @@ def main() -> None:
     if args.table_only or args.backfill_conditioning or args.backfill_final_eval:
         write_report(load_runs(args.out), args.grid)
         return
-    data = {ds: data_summary(ds) for ds in {ds for _, ds, _ in cfg["runs"]}}
+    selected = [(algo, ds, seed) for algo, ds, seed in cfg["runs"]
+                if (not args.only or algo in args.only) and (not args.datasets or ds in args.datasets)
+                and (not args.seeds or seed in args.seeds)]
+    data = {ds: data_summary(ds) for ds in {ds for _, ds, _ in selected}}  # only the datasets these runs use
     specs = [
         dict(study=args.grid, algo=algo, dataset=ds, seed=seed, steps=cfg["steps"], eval_every=cfg["eval_every"],
              batch_size=args.batch_size, eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, eta=ETA,
              target_return=ETA * data[ds]["best_return"], data=data[ds], learning_rate=args.learning_rate, warmup_steps=cfg["steps"] // 10,
              context_len=args.context_len, precision=args.precision, compile=args.compile, threads=args.threads,
              **({"n_heads": library_heads()} if algo == "d3rlpy_dt" else {}))  # d3rlpy's DT at our size
-        for algo, ds, seed in cfg["runs"]
-        if (not args.only or algo in args.only) and (not args.datasets or ds in args.datasets)
-        and (not args.seeds or seed in args.seeds)
+        for algo, ds, seed in selected
     ]
     done = {key(r) for r in load_runs(args.out) if "error" not in r}
     specs = [s for s in specs if key(s) not in done]
