@@ -150,10 +150,18 @@ def machine_info() -> dict:
     from importlib import metadata
 
     cpu = platform.processor() or "unknown"
+    cpu_id: dict = {}
     try:
-        cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
+        fields = dict(line.split(":", 1) for line in Path("/proc/cpuinfo").read_text().split("\n\n")[0].splitlines()
+                      if ":" in line)
+        fields = {k.strip(): v.strip() for k, v in fields.items()}
+        cpu = fields.get("model name", cpu)
+        # "AMD EPYC" names several generations (session 16's Zen 2 has no AVX512 at all, session 14's had
+        # AVX512-BF16): family/model and the bf16 flags tell them apart
+        flags = set(fields.get("flags", "").split())
+        cpu_id = {"cpu_family": fields.get("cpu family"), "cpu_model": fields.get("model"),
+                  "cpu_bf16_flags": sorted(flags & {"avx512f", "avx512_bf16", "amx_bf16"})}
+    except OSError:
         pass
     versions = {}
     for package in ("torch", "mujoco", "gymnasium", "minari"):
@@ -161,7 +169,7 @@ def machine_info() -> dict:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
             versions[package] = None
-    return {"cpu": cpu, **versions}
+    return {"cpu": cpu, **cpu_id, **versions}
 
 
 def recorded_run(spec: dict, run: Callable[[dict], dict]) -> tuple[dict | None, dict]:

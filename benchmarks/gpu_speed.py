@@ -150,7 +150,7 @@ def main() -> None:
                 time_steps(model, buffer, 3, args.device)  # compiles (compile=True), warms the allocator
                 result["cells"][key] = {
                     "model": name, "batch": batch, "precision": precision, "compile": compile,
-                    "trains_in": "bf16" if model._amp_dtype is not None else "fp32",
+                    "trains_in": model.trains_in,
                     "warmup_s": time.perf_counter() - t0, "wall_s": [], "cpu_s": [],
                     "peak_mib": (th.cuda.max_memory_allocated() - held) / 2**20 if cuda else 0.0}
                 models[key] = model

@@ -726,6 +726,12 @@ class DRDT3(BaseAlgorithm):
             return contextlib.nullcontext()
         return th.autocast(self.device.type, dtype=dtype)
 
+    @property
+    def trains_in(self) -> str:
+        """The precision the training forward actually runs in: ``"bf16"`` where ``precision="bf16"`` and this
+        device supports it, else ``"fp32"`` (``precision`` keeps what was asked, for a machine that has it)."""
+        return "bf16" if getattr(self, "_amp_dtype", None) is not None else "fp32"
+
     def _resolve_precision(self) -> th.dtype | None:
         """The autocast dtype for ``self.precision``; warns and returns None (fp32) where bf16 is unsupported."""
         if self.precision == "fp32":

@@ -108,7 +108,7 @@ def test_unsupported_bf16_warns_and_trains_in_fp32(monkeypatch):
         model.setup_dataset()  # (rebuilds the policy: the timestep table is sized from the data)
         model.learn(3)
     assert sum("precision='bf16'" in str(w.message) for w in record) == 1  # once, not once per rebuild
-    assert model._amp_dtype is None
+    assert model._amp_dtype is None and model.trains_in == "fp32"
     assert not th.is_autocast_enabled(th.device(DEVICE).type)
     assert np.isfinite(float(model.train_step(model._get_buffer())["loss"]))
     assert model.precision == "bf16"  # what the user asked stays the setting (another machine may have it)
@@ -126,6 +126,8 @@ def test_precision_and_compile_are_saved(tmp_path):
     loaded = DT3.load(tmp_path / "m", env=Box5Env(), dataset=fixed_buffer(), device=DEVICE)
     assert loaded.precision == "bf16" and loaded.compile is False
     assert loaded._amp_dtype == (th.bfloat16 if BF16 else None)
+    assert loaded.trains_in == ("bf16" if BF16 else "fp32")
+    assert make(DT3, "fp32").trains_in == "fp32"
 
 
 def test_compiled_step_matches_eager_step():
