@@ -109,6 +109,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # the paper's recipe with end-aligned windows: every step equally often the diffusion loss's target (DT's
     # start-aligned windows never make an episode's first K-1 steps one and its last K times as often)
     "drdt3_end": ("DRDT3", {"window_sampling": "end"}, {}),
+    # the same ingredient given to DT (whose loss covers every window position, not only the newest): is the gain
+    # DRDT3's, or the windows'?
+    "dt_end": ("DT", {"window_sampling": "end"}, {}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -125,6 +128,7 @@ LABELS = {
     **{f"dt3_h{h}": f"DT3, {h} head{'s' if h > 1 else ''}" for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
     "drdt3_end": "DRDT3, end-aligned windows",
+    "dt_end": "DT, end-aligned windows",
 }
 
 _HM, _HMR, _HME = "hopper-medium", "hopper-medium-replay", "hopper-medium-expert"
@@ -192,6 +196,8 @@ GRIDS: dict[str, dict] = {
         *[("drdt3_end", _HMR, s) for s in (0, 1, 2)],
         # session 16: a 4th seed, so that all four of DT's medium-replay seeds are paired
         ("drdt3_end", _HMR, 3),
+        # and DT with the same windows (the fair control: one ingredient given to both sides)
+        *[("dt_end", _HMR, s) for s in (0, 1, 2)],
     ]),
 }
 
