@@ -6,7 +6,8 @@ Gaussian noise of a per-episode level (0.5, 1.0, 1.5) or are uniformly random; m
 fall early. It trains DRDT3 and DT on it, evaluates both and prints a table. With ``--dataset``
 (any Minari id) and ``--env`` it does the same on that data, downloading it through Minari when it
 is not in the local store, with the library's model sizes and learning rate (the built-in data uses a
-smaller model and a decaying rate tuned to it), bf16 and a warm-up of a tenth of ``--steps``.
+smaller model and a decaying rate tuned to it), bf16 where the CPU has it (AMX or AVX512-BF16; fp32
+elsewhere, said once at the start) and a warm-up of a tenth of ``--steps``.
 """
 
 from __future__ import annotations
@@ -154,17 +155,24 @@ def run_quickstart(
 
     :return: ``{"behaviour data" | "DT" | "DRDT3": {"return": ..., "normalized": ...}}``.
     """
+    import torch
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.utils import LinearSchedule
 
     from sb3_drdt3 import DRDT3, DT
+    from sb3_drdt3 import drdt3 as drdt3_module
     from sb3_drdt3.data import load_trajectories
     from sb3_drdt3.evaluation import evaluate
 
     out = Path(output)
     started = time.time()
+    # The training fast path where this CPU has it: bf16 autocast needs AMX or AVX512-BF16; elsewhere fp32,
+    # said once here rather than warned by each model.
+    bf16, why_not = drdt3_module.bf16_support(torch.device("cpu"))
+    precision = "bf16" if bf16 else "fp32"
+    print(f"Training precision: {precision}" + ("" if bf16 else f" ({why_not})"))
     commit, load_before = _commit(), os.getloadavg()
     if dataset is None:
         print(f"Building the local dataset {QUICKSTART_DATASET} ({QUICKSTART_ENV}, mixed quality) ...")
@@ -173,15 +181,14 @@ def run_quickstart(
         # A small model suffices here and fits the CPU budget; the paper's sizes are the defaults.
         # The learning rate decays linearly from 1e-3 to 1e-4: at a constant 1e-3 both models reach
         # 1000 within 600 steps and then oscillate (a late drop can land on the final evaluation).
-        # bf16 autocast: the training fast path (fp32 with a warning where the CPU lacks bf16).
         kwargs = dict(batch_size=256, warmup_steps=100, learning_rate=LinearSchedule(1e-3, 1e-4, 1.0),
-                      return_scale=100.0, precision="bf16")
+                      return_scale=100.0, precision=precision)
         policy_kwargs = dict(embed_dim=64)
     else:
         _ensure_minari_dataset(dataset)
         # The library's defaults (the paper's sizes and learning rate) on the fast path, with the warm-up
         # scaled to the run: the default 10,000 warm-up steps would outlast a quickstart's --steps.
-        kwargs = dict(batch_size=256, warmup_steps=quickstart_warmup(steps), precision="bf16")
+        kwargs = dict(batch_size=256, warmup_steps=quickstart_warmup(steps), precision=precision)
         policy_kwargs = {}
     buffer = load_trajectories(dataset, seed=seed)
     print(buffer)

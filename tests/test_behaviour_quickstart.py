@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 
 import numpy as np
 import pytest
 import torch as th
 
 from sb3_drdt3 import DT, quickstart
+from sb3_drdt3 import drdt3 as drdt3_module
 from sb3_drdt3.data import TrajectoryBuffer, collect_dataset
 
 ROWS = {
@@ -70,14 +72,22 @@ def test_main_passes_its_command(monkeypatch):
     assert seen["args"][2:4] == (7, "some dir")
 
 
-def test_a_run_writes_its_record(minari_tmp, tmp_path):
-    """A tiny run on a local Minari dataset (--dataset) writes quickstart.json with the table it printed."""
+def test_a_run_writes_its_record(minari_tmp, tmp_path, monkeypatch, capsys):
+    """A tiny run on a local Minari dataset (--dataset) writes quickstart.json with the table it printed.
+
+    On a CPU without bf16 (faked here, so the test means the same on every machine) it trains in fp32 and says
+    so once, instead of each model warning that the bf16 it was asked for is missing."""
+    monkeypatch.setattr(drdt3_module, "bf16_support", lambda device: (False, "no bf16 on this test CPU"))
     collect_dataset("Pendulum-v1", None, "test/pendulum/random-v0", 300, seed=0)
     out = tmp_path / "qs"
-    rows = quickstart.run_quickstart(
-        "test/pendulum/random-v0", "Pendulum-v1", steps=2, output=str(out), eval_episodes=1, progress_bar=False,
-        curve_points=1, curve_episodes=1,
-    )
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rows = quickstart.run_quickstart(
+            "test/pendulum/random-v0", "Pendulum-v1", steps=2, output=str(out), eval_episodes=1, progress_bar=False,
+            curve_points=1, curve_episodes=1,
+        )
+    assert not [w for w in caught if "precision=" in str(w.message)]
+    assert "Training precision: fp32 (no bf16 on this test CPU)" in capsys.readouterr().out
     saved = json.loads((out / "quickstart.json").read_text())
     assert saved["command"] == (
         f"python -m sb3_drdt3 quickstart --dataset test/pendulum/random-v0 --env Pendulum-v1 --steps 2 "
@@ -87,7 +97,7 @@ def test_a_run_writes_its_record(minari_tmp, tmp_path):
     assert set(saved["results"]) == {"behaviour data", "DT", "DRDT3"}
     for name, row in rows.items():
         assert saved["results"][name]["return"] == pytest.approx(row["return"])
-    assert saved["wall_s"] > 0 and saved["settings"]["steps"] == 2
+    assert saved["wall_s"] > 0 and saved["settings"]["steps"] == 2 and saved["settings"]["precision"] == "fp32"
     # The warm-up fits the run (the library's 10,000 steps would keep the rate at steps / 10,000 of its value).
     model = DT.load(out / "dt_model.zip")
     assert model.warmup_steps == saved["settings"]["warmup_steps"] == 1
