@@ -17,6 +17,7 @@ import inspect
 import io
 import os
 import time
+import types
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -220,6 +221,15 @@ class DRDT3(BaseAlgorithm):
         if isinstance(context_len, bool) or not isinstance(context_len, (int, np.integer)) or context_len < 1:
             raise ValueError(f"context_len (K, the steps of history the model sees) must be an int >= 1, got "
                              f"{context_len!r} (the paper and this package use 6).")
+        for name, value in (("return_scale", return_scale), ("rtg_scale_factor", rtg_scale_factor)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value) \
+                    or value <= 0:
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r} "
+                                 f"({'returns-to-go are divided by it' if name == 'return_scale' else 'eta: the target return is eta x the best dataset return'}).")
+        if isinstance(n_diffusion_steps, bool) or not isinstance(n_diffusion_steps, (int, np.integer)) \
+                or n_diffusion_steps < 1:
+            raise ValueError(f"n_diffusion_steps (N, the refiner's diffusion steps) must be an int >= 1, got "
+                             f"{n_diffusion_steps!r} (the paper uses 5).")
         if dt3_loss not in ("l1", "l2", None):
             raise ValueError(f"dt3_loss must be 'l1', 'l2' or None, got {dt3_loss!r}.")
         if refiner_type not in ("diffusion", None):
@@ -380,10 +390,12 @@ class DRDT3(BaseAlgorithm):
         """
         if source is None and self._dataset_ready:
             return self._buffer  # type: ignore[return-value]
+        buffer = self._get_buffer() if source is None else self._load_dataset(source)
+        # Checked before anything changes: refused data leaves the model with the data it had
+        buffer.check_env(self.observation_space, self.action_space)
+        check_actions_within(buffer.actions, self.action_space)
         if source is not None:
-            self.dataset = source
-            self._buffer = self._load_dataset(source)
-        buffer = self._get_buffer()
+            self.dataset, self._buffer = source, buffer
         if self._timestep_table_is_a_guess() and buffer.max_timestep != self.policy.max_timestep:
             self._rebuild_policy(buffer.max_timestep)
         self._init_from_buffer(buffer)
@@ -416,7 +428,12 @@ class DRDT3(BaseAlgorithm):
                 "DRDT3 learns from a fixed dataset and none was given: pass dataset=... to "
                 "DRDT3(...) or to DRDT3.load(path, env=env, dataset=...), or call model.setup_dataset(source)."
             )
-        return load_trajectories(source, seed=self.seed or 0)
+        # The model's spaces go along, so that data without spaces (flat arrays, episode dicts) takes them, as
+        # load_trajectories(data, env) does: flat observations for a Dict-observation env load as that Dict
+        if getattr(self, "observation_space", None) is None:  # (env=None at construction: the data brings the env)
+            return load_trajectories(source, seed=self.seed or 0)
+        spaces_of_model = types.SimpleNamespace(observation_space=self.observation_space, action_space=self.action_space)
+        return load_trajectories(source, spaces_of_model, seed=self.seed or 0)
 
     def _get_buffer(self) -> TrajectoryBuffer:
         """The training data, loaded from ``self.dataset`` on first use (unchecked: see :meth:`setup_dataset`)."""
@@ -814,11 +831,18 @@ class DRDT3(BaseAlgorithm):
         # with what predict starts from. Weights alone (`get_parameters()`): a nonzero target counts as
         # chosen, zero as none (what a model without a target holds).
         target = policy.get("target_return")
-        if _LOADING.get() or target is None:
+        if _LOADING.get():
             return  # (`load`: the zip's own flags are in force)
-        if flags is None:
-            flags = (False, True) if float(target) != 0.0 else (True, False)
-        self._target_return_rule, self._target_return_applied = flags
+        if target is not None:
+            if flags is None:
+                flags = (False, True) if float(target) != 0.0 else (True, False)
+            self._target_return_rule, self._target_return_applied = flags
+        # Weights of a model that had not seen data (no statistics, or the paper's rule not applied yet) on a model
+        # that has: take the data's statistics and target again, as a fresh model would, rather than train or act
+        # on unnormalised observations from a zero return (setup_dataset() would see the data as done).
+        if self._dataset_ready and (not bool(self.policy.stats_initialized)
+                                    or (self._target_return_rule and not self._target_return_applied)):
+            self._init_from_buffer(self._buffer)
 
     def _excluded_save_params(self) -> list[str]:
         # (the compiled loss and the autocast dtype are rebuilt from `compile`/`precision` on load)

@@ -62,10 +62,64 @@ def test_setup_dataset_with_a_new_source_checks_it():
     other = toy_episodes(seed=1)
     assert model.setup_dataset(other).n_episodes == len(other) and model.dataset is other
     wrong = [dict(ep, actions=ep["actions"][:, :1]) for ep in toy_episodes()]
-    with pytest.raises(DatasetError, match="action space"):
+    with pytest.raises(DatasetError, match="actions must have shape"):
         model.setup_dataset(wrong)
     with pytest.raises(DatasetError, match="none was given"):
         DRDT3("MlpSeqPolicy", ToyEnv(), policy_kwargs=dict(TINY)).setup_dataset()
+
+
+def test_refused_data_leaves_the_model_with_its_own():
+    """setup_dataset(source) checks the new data before switching to it: after a refusal the model keeps its
+    data, and a later learn trains on that (not on the refused data)."""
+    model = make()
+    model.setup_dataset()
+    kept = model._buffer
+    outside = [dict(ep, actions=ep["actions"] * 10.0) for ep in toy_episodes(seed=1)]  # ToyEnv's bounds are small
+    bad = TrajectoryBuffer.from_episodes(outside)
+    with pytest.raises(DatasetError, match="outside"):
+        model.setup_dataset(bad)
+    assert model._buffer is kept and model.dataset is not bad
+    model.learn(2, log_interval=None)
+    assert model._buffer is kept
+    with pytest.raises(DatasetError, match="outside"):  # (as a fresh model refuses it)
+        make(dataset=bad).learn(1, log_interval=None)
+
+
+def test_flat_arrays_for_a_dict_observation_env():
+    """Flat D4RL-style arrays take the model's Dict observation space, as load_trajectories(data, env) does."""
+    from toys import ToyDictEnv
+
+    episodes = toy_episodes(dict_obs=True)
+    flat = {
+        "observations": np.concatenate([np.concatenate([ep["observations"][k] for k in sorted(ep["observations"])],
+                                                       axis=-1)[:-1] for ep in episodes]),
+        "actions": np.concatenate([ep["actions"] for ep in episodes]),
+        "rewards": np.concatenate([ep["rewards"] for ep in episodes]),
+        "terminals": np.concatenate([np.eye(len(ep["rewards"]), dtype=bool)[-1] for ep in episodes]),
+        "timeouts": np.concatenate([np.zeros(len(ep["rewards"]), bool) for ep in episodes]),
+    }
+    model = DRDT3("MlpSeqPolicy", ToyDictEnv(), dataset=flat, batch_size=8, context_len=3, warmup_steps=1, seed=0,
+                  return_scale=10.0, policy_kwargs=dict(TINY))
+    buffer = model.setup_dataset()
+    assert buffer.n_steps == len(flat["rewards"]) and buffer.observation_space == ToyDictEnv().observation_space
+    model.learn(2, log_interval=None)
+
+
+def test_untrained_weights_on_a_model_that_has_seen_data_take_the_data_again():
+    """Restoring a model's initial weights (taken before its data was seen: no statistics, no target) after a
+    learn, as one does to restart training: the model takes the data's statistics and target again, as a fresh
+    model does, instead of training on unnormalised observations from a zero target."""
+    model = make(policy_kwargs={**TINY, "max_timestep": 8})
+    initial = {k: ({n: t.clone() for n, t in v.items()} if k == "policy" else v)
+               for k, v in model.get_parameters().items()}
+    model.learn(2, log_interval=None)
+    best = max(float(np.sum(ep["rewards"])) for ep in toy_episodes())
+    model.set_parameters(initial)
+    model.learn(2, log_interval=None)
+    assert bool(model.policy.stats_initialized)
+    np.testing.assert_allclose(model.policy.obs_mean.numpy(), model._buffer.obs_mean)
+    assert model.target_return == pytest.approx(best, rel=1e-6)
+    assert float(model.policy.target_return) == pytest.approx(best, rel=1e-6)
 
 
 def test_target_return_lives_in_the_policy_buffer():

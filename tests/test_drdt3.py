@@ -816,6 +816,15 @@ def test_bad_context_len_is_named(episodes, k):
         make_model(episodes, context_len=k)
 
 
+@pytest.mark.parametrize("name, value", [("return_scale", 0.0), ("return_scale", -1000.0), ("return_scale", float("nan")),
+                                         ("rtg_scale_factor", 0), ("rtg_scale_factor", float("inf")),
+                                         ("n_diffusion_steps", 0), ("n_diffusion_steps", 2.5)])
+def test_bad_scales_and_diffusion_steps_are_named(episodes, name, value):
+    # (return_scale=0 used to train to NaN weights, n_diffusion_steps=0 to end in a ZeroDivisionError)
+    with pytest.raises(ValueError, match=name):
+        make_model(episodes, **{name: value})
+
+
 def test_bad_input_errors(episodes):
     with pytest.raises(ValueError, match="Box action space"):
         DRDT3("MlpSeqPolicy", gym.make("CartPole-v1"), dataset=episodes)
