@@ -258,6 +258,16 @@ def test_from_episodes_accepts_t_plus_one_observations(rng):
         TrajectoryBuffer.from_episodes([])
 
 
+def test_an_episodes_returns_to_go_do_not_depend_on_earlier_episodes():
+    """A huge reward in one episode leaves the next episode's returns-to-go exact (differences of one
+    cumulative sum over the dataset gave [0, 0, 0] here)."""
+    episodes = [{"observations": np.zeros((n + 1, 2), np.float32), "actions": np.zeros((n, 1), np.float32),
+                 "rewards": np.asarray(r, np.float64), "terminations": np.eye(n, dtype=bool)[-1]}
+                for n, r in ((1, [1e17]), (3, [0.1, 0.2, 0.3]))]
+    buffer = TrajectoryBuffer.from_episodes(episodes)
+    np.testing.assert_allclose(buffer.returns_to_go, [1e17, *brute_rtg([0.1, 0.2, 0.3])], rtol=1e-6)
+
+
 def test_normalized_score_and_repr(data):
     buffer = load_trajectories(data, ref_min_score=-10.0, ref_max_score=30.0)
     np.testing.assert_allclose(buffer.normalized_score([-10.0, 30.0, 10.0]), [0.0, 100.0, 50.0])
@@ -265,6 +275,20 @@ def test_normalized_score_and_repr(data):
     assert "TrajectoryBuffer(" in text and f"n_episodes={buffer.n_episodes}" in text
     with pytest.raises(DatasetError, match="no reference scores"):
         load_trajectories(data).normalized_score(1.0)
+
+
+@pytest.mark.parametrize("low, high", [(5.0, 5.0), (float("nan"), 100.0), (0.0, float("inf"))])
+def test_reference_scores_that_cannot_normalise_are_refused(data, low, high):
+    """(5, 5) used to give -inf, (nan, 100) nan and (0, inf) 0.0, as scores"""
+    with pytest.raises(DatasetError, match="must be finite and differ"):
+        load_trajectories(data, ref_min_score=low, ref_max_score=high)
+    buffer = TrajectoryBuffer.from_episodes(
+        [{"observations": np.zeros((3, 2), np.float32), "actions": np.zeros((2, 1), np.float32),
+          "rewards": np.ones(2)}], ref_min_score=low, ref_max_score=high)  # (metadata of a dataset built elsewhere)
+    with pytest.raises(DatasetError, match="cannot normalise a return"):
+        buffer.normalized_score(1.0)
+    with pytest.raises(DatasetError, match="pass both or neither"):
+        load_trajectories(data, ref_min_score=0.0)  # (a lone score)
 
 
 def test_make_env_without_spec(buffer):

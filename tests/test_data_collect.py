@@ -492,3 +492,13 @@ def test_collect_refuses_a_bad_seed_and_degenerate_reference_scores(minari_tmp):
     for low, high in [(10.0, 10.0), (float("nan"), 1.0), (0.0, float("inf"))]:
         with pytest.raises(DatasetError, match="must be finite and differ"):
             collect_dataset("Pendulum-v1", None, "test/ref-v0", 5, ref_min_score=low, ref_max_score=high)
+
+
+@pytest.mark.parametrize("value, match", [(5.0, "outside the action space bounds"), (float("nan"), "non-finite")])
+def test_collect_refuses_actions_the_dataset_could_not_train_on(minari_tmp, value, match):
+    """Pendulum's bounds are [-2, 2]: the env clips 5.0, but the dataset would store 5.0 (and NaN makes it
+    unusable), so collection stops at the first such step, naming it, and writes nothing."""
+    with pytest.raises(DatasetError, match=f"{match}.*"):
+        collect_dataset("Pendulum-v1", lambda obs: np.array([value], np.float32), "test/bad-actions-v0", 5, seed=0)
+    assert "test/bad-actions-v0" not in minari.list_local_datasets()
+    collect_dataset("Pendulum-v1", lambda obs: np.array([2.0], np.float32), "test/edge-actions-v0", 5, seed=0)

@@ -261,10 +261,14 @@ class TrajectoryBuffer:
         # Per-step derived quantities (vectorised over episodes).
         episode_ends = self.episode_starts + self.episode_lengths
         rewards64 = self.rewards.astype(np.float64)
-        cumulative = np.concatenate([[0.0], np.cumsum(rewards64)])
         self._step_episode_end = np.repeat(episode_ends, self.episode_lengths)  # (N,) exclusive end
-        with np.errstate(over="ignore"):
-            self.returns_to_go = (cumulative[self._step_episode_end] - cumulative[:-1]).astype(np.float32)
+        # A reversed cumulative sum within each episode (differences of one cumulative sum over the whole dataset
+        # would lose an episode's small rewards after an earlier episode's large ones)
+        rtg64 = np.empty(n_steps, dtype=np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for start, end in zip(self.episode_starts.tolist(), episode_ends.tolist()):
+                rtg64[start:end] = np.cumsum(rewards64[start:end][::-1])[::-1]
+            self.returns_to_go = rtg64.astype(np.float32)
         if not np.isfinite(self.returns_to_go).all():
             first = int(np.flatnonzero(~np.isfinite(self.returns_to_go))[0])
             raise DatasetError(
@@ -575,7 +579,14 @@ class TrajectoryBuffer:
                 "ref_min_score= and ref_max_score= (collect_dataset/replay_buffer_to_minari) or pass them to "
                 "load_trajectories."
             )
-        return d4rl_normalized_score(returns, self.ref_min_score, self.ref_max_score)
+        low, high = float(self.ref_min_score), float(self.ref_max_score)
+        if not (np.isfinite(low) and np.isfinite(high)) or low == high:
+            raise DatasetError(
+                f"{self._describe()} has reference scores ref_min_score={low}, ref_max_score={high} that cannot "
+                "normalise a return: they must be finite and differ. Pass the returns of a random and an expert "
+                "policy to load_trajectories(..., ref_min_score=..., ref_max_score=...)."
+            )
+        return d4rl_normalized_score(returns, low, high)
 
     def __repr__(self) -> str:
         returns = self.episode_returns

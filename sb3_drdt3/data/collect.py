@@ -197,6 +197,22 @@ def _make_actor(
     )
 
 
+def _check_collected_action(action: np.ndarray, action_space: spaces.Box, step: int) -> None:
+    """Refuse a policy's action that the dataset could not be trained on: non-finite, or outside the action
+    space's bounds (the env would clip it, but the dataset would keep what the policy returned)."""
+    if not np.isfinite(action).all():
+        raise DatasetError(
+            f"The policy returned a non-finite action {action} at step {step}: the dataset would be unusable. "
+            "Fix the policy (or its inputs) so that it returns finite actions."
+        )
+    if actions_outside(action.astype(np.float64), action_space.low.reshape(-1), action_space.high.reshape(-1)).any():
+        raise DatasetError(
+            f"The policy returned the action {action} at step {step}, outside the action space bounds "
+            f"[{action_space.low}, {action_space.high}]: the env would clip it, but the dataset would store it "
+            "as returned. Clip the policy's actions to the bounds (np.clip(action, low, high)), or rescale them."
+        )
+
+
 def collect_dataset(
     env: EnvLike,
     policy: Any,
@@ -289,6 +305,7 @@ def collect_dataset(
                 f"needs {action_space.shape}. Return one action for one observation."
             )
         action = action.astype(action_space.dtype)
+        _check_collected_action(action, action_space, step)
         obs, reward, terminated, truncated, _ = gym_env.step(action)
         if isinstance(actor, _ModelActor):
             actor.observe(reward)

@@ -24,6 +24,7 @@ from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
 from sb3_drdt3.data._minari import (
+    check_ref_scores,
     damaged_dataset_error,
     env_specs,
     load_minari,
@@ -134,6 +135,8 @@ def load_trajectories(
         buffer.ref_min_score = float(ref_min_score)
     if ref_max_score is not None:
         buffer.ref_max_score = float(ref_max_score)
+    if ref_min_score is not None or ref_max_score is not None:
+        check_ref_scores(buffer.ref_min_score, buffer.ref_max_score)  # (what the overrides leave: both, usable)
     if env is not None:
         buffer.check_env(env_obs_space, env_act_space)
         check_actions_within(buffer.actions, env_act_space)  # as the model refuses them
