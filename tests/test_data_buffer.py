@@ -258,6 +258,29 @@ def test_from_episodes_accepts_t_plus_one_observations(rng):
         TrajectoryBuffer.from_episodes([])
 
 
+def _one_episode(**overrides) -> dict:
+    return {"observations": np.zeros((4, 2), np.float32), "actions": np.zeros((3, 1), np.float32),
+            "rewards": np.ones(3), **overrides}
+
+
+@pytest.mark.parametrize("overrides, match", [
+    ({"actions": np.array([[0], [2], [1]])}, "look like discrete action ids"),  # (no env: the space is inferred)
+    ({"terminations": np.array([0.0, 0.0, 0.5])}, "must hold booleans"),  # (used to become True)
+    ({"terminations": np.array([0.0, 0.0, np.nan])}, "must hold booleans"),
+    ({"observations": np.zeros((4, 0), np.float32)}, "obs_dim >= 1"),
+    ({"actions": np.zeros((3, 0), np.float32)}, "act_dim >= 1"),
+])
+def test_episodes_that_cannot_be_trained_on_are_refused(overrides, match):
+    with pytest.raises(DatasetError, match=match):
+        TrajectoryBuffer.from_episodes([_one_episode(**overrides)])
+
+
+def test_sample_refuses_an_int_for_rng():
+    buffer = TrajectoryBuffer.from_episodes([_one_episode()])
+    with pytest.raises(DatasetError, match="np.random.Generator"):
+        buffer.sample(2, 2, rng=0)
+
+
 def test_an_episodes_returns_to_go_do_not_depend_on_earlier_episodes():
     """A huge reward in one episode leaves the next episode's returns-to-go exact (differences of one
     cumulative sum over the dataset gave [0, 0, 0] here)."""

@@ -11,7 +11,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.registration import EnvSpec
 
-from sb3_drdt3.data.checks import actions_outside, check_action_space, same_structure
+from sb3_drdt3.data.checks import actions_outside, check_action_space, check_flags, same_structure
 from sb3_drdt3.data.d4rl import d4rl_normalized_score
 from sb3_drdt3.data.errors import DatasetError
 from sb3_drdt3.data.spaces import flat_dim, flatten_observation, flatten_space
@@ -169,18 +169,21 @@ class TrajectoryBuffer:
                 f"({observations.shape[0]} steps, {len(episode_lengths)} episodes): there is nothing to learn "
                 "from. Collect data first, e.g. with sb3_drdt3.data.collect_dataset."
             )
-        if observations.ndim != 2:
+        if observations.ndim != 2 or observations.shape[1] == 0:
+            fix = ("For a one-number observation pass observations.reshape(-1, 1)." if observations.ndim == 1 else
+                   "Flatten structured or image observations with sb3_drdt3.data.flatten_observation first.")
             raise DatasetError(
-                f"observations must be a 2-D (n_steps, obs_dim) array of flattened observations, got shape "
-                f"{observations.shape}. Flatten them with sb3_drdt3.data.flatten_observation first."
+                f"observations must be a 2-D (n_steps, obs_dim) array of flattened observations with obs_dim >= 1, "
+                f"got shape {observations.shape}. {fix}"
             )
-        if actions.ndim != 2:
+        if actions.ndim != 2 or actions.shape[1] == 0:
             raise DatasetError(
-                f"actions must be a 2-D (n_steps, act_dim) array, got shape {actions.shape}. For a 1-D action "
-                "space pass actions.reshape(-1, 1)."
+                f"actions must be a 2-D (n_steps, act_dim) array with act_dim >= 1, got shape {actions.shape}. For a "
+                "one-number action pass actions.reshape(-1, 1)."
             )
         if rewards.ndim != 1:
-            raise DatasetError(f"rewards must be a 1-D (n_steps,) array, got shape {rewards.shape}.")
+            raise DatasetError(f"rewards must be a 1-D (n_steps,) array, got shape {rewards.shape}. Pass one reward "
+                               "per step: rewards.reshape(-1) for a (n_steps, 1) array.")
         n_steps = observations.shape[0]
         if actions.shape[0] != n_steps or rewards.shape[0] != n_steps:
             raise DatasetError(
@@ -192,9 +195,14 @@ class TrajectoryBuffer:
                 f"Length mismatch: {len(episode_lengths)} episode lengths but {len(terminations)} "
                 "termination flags. Give one of each per episode."
             )
-        if not np.issubdtype(episode_lengths.dtype, np.integer) or np.any(episode_lengths <= 0):
+        if not np.issubdtype(episode_lengths.dtype, np.integer):
             raise DatasetError(
-                f"episode_lengths must be positive integers, got {episode_lengths[:10]}... Drop empty episodes."
+                f"episode_lengths must be an integer array, got dtype {episode_lengths.dtype}. Pass "
+                "episode_lengths.astype(np.int64) if they are whole numbers."
+            )
+        if np.any(episode_lengths <= 0):
+            raise DatasetError(
+                f"episode_lengths must be positive, got {episode_lengths[:10]}... Drop empty episodes."
             )
         if int(episode_lengths.sum()) != n_steps:
             raise DatasetError(
@@ -224,6 +232,12 @@ class TrajectoryBuffer:
             )
         self._action_space_inferred = action_space is None
         if action_space is None:
+            if np.issubdtype(actions.dtype, np.integer):
+                raise DatasetError(
+                    f"actions are integers ({actions.dtype}), which look like discrete action ids: DRDT3 needs a "
+                    "continuous (Box) action space. If they are continuous values, pass actions.astype(np.float32), "
+                    "or load them with the env (load_trajectories(data, env)) so its Box action space applies."
+                )
             action_space = spaces.Box(
                 actions.min(axis=0).astype(np.float32),
                 actions.max(axis=0).astype(np.float32),
@@ -401,7 +415,7 @@ class TrajectoryBuffer:
                     raise DatasetError(
                         f"Length mismatch in episode {i}: {term_key} has shape {flags.shape}, expected ({length},)."
                     )
-                flags = flags.astype(bool)
+                flags = check_flags(f"Episode {i}'s {term_key}", flags)
                 if flags[:-1].any():
                     raise DatasetError(
                         f"Episode {i} has {term_key}=True at step {int(np.flatnonzero(flags[:-1])[0])}, before its "
@@ -473,6 +487,9 @@ class TrajectoryBuffer:
         for name, value in (("batch_size", batch_size), ("context_len", context_len)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise DatasetError(f"{name} must be a positive int, got {value!r}.")
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise DatasetError(f"rng must be a np.random.Generator (np.random.default_rng(seed)) or None, got "
+                               f"{type(rng).__name__}.")
         rng = self._rng if rng is None else rng
         k = int(context_len)
         drawn = rng.integers(0, self.n_steps, size=int(batch_size))  # (B,) the window's first or newest step

@@ -74,6 +74,16 @@ def check_actions_within(actions: np.ndarray, action_space: spaces.Box) -> None:
         )
 
 
+def check_flags(name: str, flags: np.ndarray) -> np.ndarray:
+    """``flags`` (termination or timeout flags) as booleans, refusing values other than booleans or 0/1.
+
+    :raises DatasetError: naming the flags and values like the bad ones
+    """
+    if flags.dtype != np.bool_ and not np.isin(flags, (0, 1)).all():
+        raise DatasetError(f"{name} must hold booleans (or 0/1), got values like {np.unique(flags)[:5]}.")
+    return flags.astype(bool)
+
+
 def same_structure(a: spaces.Space, b: spaces.Space) -> bool:
     """True when two observation spaces have the same type, Dict keys and leaf shapes (bounds aside)."""
     if isinstance(a, spaces.Dict) or isinstance(b, spaces.Dict):

@@ -32,7 +32,7 @@ from sb3_drdt3.data._minari import (
     split_flat_episodes,
 )
 from sb3_drdt3.data.buffer import TrajectoryBuffer, check_float32_range
-from sb3_drdt3.data.checks import check_action_space, check_actions_within, check_step_arrays
+from sb3_drdt3.data.checks import check_action_space, check_actions_within, check_flags, check_step_arrays
 from sb3_drdt3.data.d4rl import D4RL_REQUIRED_KEYS
 from sb3_drdt3.data.errors import DatasetError
 from sb3_drdt3.data.spaces import flat_dim, flatten_observation, flatten_space, observation_leaves
@@ -350,10 +350,8 @@ def _from_flat_arrays(
     for name, flags in (("terminals", terminals), ("timeouts", timeouts)):
         if flags.ndim != 1:
             raise DatasetError(f"{name} must be a 1-D (N,) array, got shape {flags.shape}.")
-        if flags.dtype != np.bool_ and not np.isin(flags, (0, 1)).all():
-            raise DatasetError(f"{name} must hold booleans (or 0/1), got values like {np.unique(flags)[:5]}.")
-    terminals = terminals.astype(bool)
-    timeouts = timeouts.astype(bool)
+    terminals = check_flags("terminals", terminals)
+    timeouts = check_flags("timeouts", timeouts)
     if action_space is not None and actions.ndim >= 2:
         actions = actions.reshape(n, -1)
     if observation_space is not None and not isinstance(raw_obs, Mapping) and observations.ndim > 2:
