@@ -155,11 +155,10 @@ def run_quickstart(
 
     :return: ``{"behaviour data" | "DT" | "DRDT3": {"return": ..., "normalized": ...}}``.
     """
-    import torch
     from stable_baselines3.common.callbacks import EvalCallback
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.utils import LinearSchedule
+    from stable_baselines3.common.utils import LinearSchedule, get_device
 
     from sb3_drdt3 import DRDT3, DT
     from sb3_drdt3 import drdt3 as drdt3_module
@@ -168,9 +167,9 @@ def run_quickstart(
 
     out = Path(output)
     started = time.time()
-    # The training fast path where this CPU has it: bf16 autocast needs AMX or AVX512-BF16; elsewhere fp32,
+    # The training fast path where the device has it (on CPU bf16 autocast needs AMX or AVX512-BF16); else fp32,
     # said once here rather than warned by each model.
-    bf16, why_not = drdt3_module.bf16_support(torch.device("cpu"))
+    bf16, why_not = drdt3_module.bf16_support(get_device("auto"))  # (the device the models will train on)
     precision = "bf16" if bf16 else "fp32"
     print(f"Training precision: {precision}" + ("" if bf16 else f" ({why_not})"))
     commit, load_before = _commit(), os.getloadavg()
