@@ -17,7 +17,6 @@ import inspect
 import io
 import os
 import time
-import types
 import warnings
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -224,10 +223,13 @@ class DRDT3(BaseAlgorithm):
         for name, value in (("return_scale", return_scale), ("rtg_scale_factor", rtg_scale_factor)):
             if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value) \
                     or value <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r} "
-                                 f"({'returns-to-go are divided by it' if name == 'return_scale' else 'eta: the target return is eta x the best dataset return'}).")
-        if isinstance(n_diffusion_steps, bool) or not isinstance(n_diffusion_steps, (int, np.integer)) \
-                or n_diffusion_steps < 1:
+                what = ("returns-to-go are divided by it" if name == "return_scale"
+                        else "eta: the target return is eta x the best dataset return")
+                yaml = " (in a YAML file write 1.0e3, not 1e3, which YAML reads as a string)" if isinstance(value, str) else ""
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}{yaml} ({what}).")
+        if refiner_type == "diffusion" and (isinstance(n_diffusion_steps, bool)
+                                            or not isinstance(n_diffusion_steps, (int, np.integer))
+                                            or n_diffusion_steps < 1):
             raise ValueError(f"n_diffusion_steps (N, the refiner's diffusion steps) must be an int >= 1, got "
                              f"{n_diffusion_steps!r} (the paper uses 5).")
         if dt3_loss not in ("l1", "l2", None):
@@ -428,12 +430,7 @@ class DRDT3(BaseAlgorithm):
                 "DRDT3 learns from a fixed dataset and none was given: pass dataset=... to "
                 "DRDT3(...) or to DRDT3.load(path, env=env, dataset=...), or call model.setup_dataset(source)."
             )
-        # The model's spaces go along, so that data without spaces (flat arrays, episode dicts) takes them, as
-        # load_trajectories(data, env) does: flat observations for a Dict-observation env load as that Dict
-        if getattr(self, "observation_space", None) is None:  # (env=None at construction: the data brings the env)
-            return load_trajectories(source, seed=self.seed or 0)
-        spaces_of_model = types.SimpleNamespace(observation_space=self.observation_space, action_space=self.action_space)
-        return load_trajectories(source, spaces_of_model, seed=self.seed or 0)
+        return load_trajectories(source, seed=self.seed or 0)
 
     def _get_buffer(self) -> TrajectoryBuffer:
         """The training data, loaded from ``self.dataset`` on first use (unchecked: see :meth:`setup_dataset`)."""

@@ -502,3 +502,27 @@ def test_collect_refuses_actions_the_dataset_could_not_train_on(minari_tmp, valu
         collect_dataset("Pendulum-v1", lambda obs: np.array([value], np.float32), "test/bad-actions-v0", 5, seed=0)
     assert "test/bad-actions-v0" not in minari.list_local_datasets()
     collect_dataset("Pendulum-v1", lambda obs: np.array([2.0], np.float32), "test/edge-actions-v0", 5, seed=0)
+
+
+class _MatrixActionEnv(gym.Env):
+    """A Box action space of shape (2, 2): its bounds are checked per entry, as the actions are."""
+
+    observation_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (2, 2), np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(3, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(3, np.float32), -float(np.abs(action).sum()), False, self.t >= 5, {}
+
+
+def test_collect_with_a_matrix_action_space(minari_tmp):
+    collect_dataset(_MatrixActionEnv(), None, "test/matrix-v0", 10, seed=0)  # (random actions, inside the bounds)
+    assert load_trajectories("test/matrix-v0").actions.shape == (10, 4)
+    with pytest.raises(DatasetError, match="outside the action space bounds"):
+        collect_dataset(_MatrixActionEnv(), lambda obs: np.array([[0.0, 0.0], [0.0, 1.5]], np.float32),
+                        "test/matrix-outside-v0", 10, seed=0)

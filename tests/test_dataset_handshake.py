@@ -62,7 +62,7 @@ def test_setup_dataset_with_a_new_source_checks_it():
     other = toy_episodes(seed=1)
     assert model.setup_dataset(other).n_episodes == len(other) and model.dataset is other
     wrong = [dict(ep, actions=ep["actions"][:, :1]) for ep in toy_episodes()]
-    with pytest.raises(DatasetError, match="actions must have shape"):
+    with pytest.raises(DatasetError, match="action space"):
         model.setup_dataset(wrong)
     with pytest.raises(DatasetError, match="none was given"):
         DRDT3("MlpSeqPolicy", ToyEnv(), policy_kwargs=dict(TINY)).setup_dataset()
@@ -86,13 +86,16 @@ def test_refused_data_leaves_the_model_with_its_own():
 
 
 def test_flat_arrays_for_a_dict_observation_env():
-    """Flat D4RL-style arrays take the model's Dict observation space, as load_trajectories(data, env) does."""
+    """Flat D4RL-style arrays fit a Dict-observation env whose observations flatten to as many numbers (as
+    load_trajectories(data, env) reads them): the model trains on them and acts on the env's Dict observations
+    as a model given the same data as episodes of Dicts does."""
     from toys import ToyDictEnv
 
     episodes = toy_episodes(dict_obs=True)
+    keys = ["observation", "desired_goal"]  # (the documented flattening order: sb3_drdt3.data.spaces)
     flat = {
-        "observations": np.concatenate([np.concatenate([ep["observations"][k] for k in sorted(ep["observations"])],
-                                                       axis=-1)[:-1] for ep in episodes]),
+        "observations": np.concatenate([np.concatenate([ep["observations"][k] for k in keys], axis=-1)[:-1]
+                                        for ep in episodes]),
         "actions": np.concatenate([ep["actions"] for ep in episodes]),
         "rewards": np.concatenate([ep["rewards"] for ep in episodes]),
         "terminals": np.concatenate([np.eye(len(ep["rewards"]), dtype=bool)[-1] for ep in episodes]),
@@ -101,8 +104,15 @@ def test_flat_arrays_for_a_dict_observation_env():
     model = DRDT3("MlpSeqPolicy", ToyDictEnv(), dataset=flat, batch_size=8, context_len=3, warmup_steps=1, seed=0,
                   return_scale=10.0, policy_kwargs=dict(TINY))
     buffer = model.setup_dataset()
-    assert buffer.n_steps == len(flat["rewards"]) and buffer.observation_space == ToyDictEnv().observation_space
-    model.learn(2, log_interval=None)
+    assert buffer.n_steps == len(flat["rewards"])
+    as_dicts = DRDT3("MlpSeqPolicy", ToyDictEnv(), dataset=episodes, batch_size=8, context_len=3, warmup_steps=1,
+                     seed=0, return_scale=10.0, policy_kwargs=dict(TINY))
+    for m in (model, as_dicts):
+        m.learn(2, log_interval=None)
+    np.testing.assert_allclose(model.policy.obs_mean.numpy(), as_dicts.policy.obs_mean.numpy(), rtol=1e-6)
+    obs = ToyDictEnv().reset(seed=0)[0]
+    np.testing.assert_allclose(model.predict(obs, deterministic=True)[0], as_dicts.predict(obs, deterministic=True)[0],
+                               rtol=1e-5, atol=1e-6)
 
 
 def test_untrained_weights_on_a_model_that_has_seen_data_take_the_data_again():

@@ -823,6 +823,8 @@ def test_bad_scales_and_diffusion_steps_are_named(episodes, name, value):
     # (return_scale=0 used to train to NaN weights, n_diffusion_steps=0 to end in a ZeroDivisionError)
     with pytest.raises(ValueError, match=name):
         make_model(episodes, **{name: value})
+    if name == "n_diffusion_steps":
+        make_model(episodes, cls=DT3, **{name: value})  # (no refiner: the number is unused, as before)
 
 
 def test_bad_input_errors(episodes):

@@ -278,10 +278,13 @@ class TrajectoryBuffer:
         self._step_episode_end = np.repeat(episode_ends, self.episode_lengths)  # (N,) exclusive end
         # A reversed cumulative sum within each episode (differences of one cumulative sum over the whole dataset
         # would lose an episode's small rewards after an earlier episode's large ones)
+        # would lose an episode's small rewards after an earlier episode's large ones); one 2-D sum per distinct
+        # episode length, so a million short episodes cost no Python loop over episodes
         rtg64 = np.empty(n_steps, dtype=np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
-            for start, end in zip(self.episode_starts.tolist(), episode_ends.tolist()):
-                rtg64[start:end] = np.cumsum(rewards64[start:end][::-1])[::-1]
+            for length in np.unique(self.episode_lengths).tolist():
+                index = self.episode_starts[self.episode_lengths == length, None] + np.arange(length)  # (E_L, L)
+                rtg64[index] = np.cumsum(rewards64[index][:, ::-1], axis=1)[:, ::-1]
             self.returns_to_go = rtg64.astype(np.float32)
         if not np.isfinite(self.returns_to_go).all():
             first = int(np.flatnonzero(~np.isfinite(self.returns_to_go))[0])
@@ -543,12 +546,22 @@ class TrajectoryBuffer:
             )
         check_action_space(action_space)
         flatten_space(observation_space)  # raises DatasetError for unsupported observation spaces
-        if not same_structure(self.observation_space, observation_space):
+        # Data without spaces (flat arrays, episode dicts of arrays) has inferred flat Boxes: it fits an env whose
+        # spaces flatten to as many numbers (flat observations of a Dict env, as load_trajectories(data, env) reads them)
+        if self._observation_space_inferred and not isinstance(self.observation_space, spaces.Dict):
+            fits = flat_dim(self.observation_space) == flat_dim(observation_space)
+        else:
+            fits = same_structure(self.observation_space, observation_space)
+        if not fits:
             raise DatasetError(
                 f"{self._describe()} has observation space {self.observation_space} but the environment has "
                 f"{observation_space} (shapes or Dict keys differ). {fix}"
             )
-        if tuple(action_space.shape) != tuple(self.action_space.shape):
+        if self._action_space_inferred:
+            fits = int(np.prod(self.action_space.shape)) == int(np.prod(action_space.shape))
+        else:
+            fits = tuple(action_space.shape) == tuple(self.action_space.shape)
+        if not fits:
             raise DatasetError(
                 f"{self._describe()} has action space {self.action_space} but the environment has "
                 f"{action_space} (shapes differ). {fix}"

@@ -197,15 +197,19 @@ def _make_actor(
     )
 
 
-def _check_collected_action(action: np.ndarray, action_space: spaces.Box, step: int) -> None:
+def _check_collected_action(action: np.ndarray, action_space: spaces.Box, bounds: tuple[np.ndarray, np.ndarray],
+                            step: int) -> None:
     """Refuse a policy's action that the dataset could not be trained on: non-finite, or outside the action
-    space's bounds (the env would clip it, but the dataset would keep what the policy returned)."""
+    space's bounds (the env would clip it, but the dataset would keep what the policy returned).
+
+    :param bounds: the action space's ``(low, high)`` as float64 arrays of its shape (computed once)
+    """
     if not np.isfinite(action).all():
         raise DatasetError(
             f"The policy returned a non-finite action {action} at step {step}: the dataset would be unusable. "
             "Fix the policy (or its inputs) so that it returns finite actions."
         )
-    if actions_outside(action.astype(np.float64), action_space.low.reshape(-1), action_space.high.reshape(-1)).any():
+    if actions_outside(action, *bounds).any():
         raise DatasetError(
             f"The policy returned the action {action} at step {step}, outside the action space bounds "
             f"[{action_space.low}, {action_space.high}]: the env would clip it, but the dataset would store it "
@@ -289,6 +293,7 @@ def collect_dataset(
 
     report_every = max(int(n_steps) // 10, 1)
     start_time = time.perf_counter()
+    bounds = (np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64))
     for step in range(int(n_steps)):
         if verbose and step and step % report_every == 0:
             returns = [float(np.sum(e.rewards)) for e in episodes]
@@ -305,7 +310,7 @@ def collect_dataset(
                 f"needs {action_space.shape}. Return one action for one observation."
             )
         action = action.astype(action_space.dtype)
-        _check_collected_action(action, action_space, step)
+        _check_collected_action(action, action_space, bounds, step)
         obs, reward, terminated, truncated, _ = gym_env.step(action)
         if isinstance(actor, _ModelActor):
             actor.observe(reward)
