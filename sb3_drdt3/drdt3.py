@@ -880,6 +880,22 @@ class DRDT3(BaseAlgorithm):
         else:
             super().save(path, exclude=exclude, include=include)
 
+    #: policy_kwargs a subclass's constructor fills in when they are not given (DT: GPT-2 blocks)
+    _policy_kwargs_defaults: dict[str, Any] = {}
+
+    @classmethod
+    def _completed_policy_kwargs(cls, given: dict[str, Any], raw: bytes, decoded: dict[str, Any] | None) -> dict[str, Any]:
+        """``load(policy_kwargs=...)``'s dict completed as the constructor completed the saved one (SB3 refuses a
+        load whose policy_kwargs differ from the zip's): the class's defaults, and the timestep table's size where
+        the data chose it (not the user). So the dict a model was built with loads it."""
+        given = {**cls._policy_kwargs_defaults, **given}
+        data = read_model_zip(io.BytesIO(raw))[1]
+        saved = (decoded or {}).get("policy_kwargs", data.get("policy_kwargs"))  # (decoded where it was pickled)
+        if isinstance(saved, dict) and "max_timestep" in saved and "max_timestep" not in given \
+                and not data.get("_max_timestep_given", False):
+            given["max_timestep"] = saved["max_timestep"]
+        return given
+
     @classmethod
     def load(  # type: ignore[override]
         cls: type[SelfDRDT3],
@@ -909,6 +925,9 @@ class DRDT3(BaseAlgorithm):
         """
         source, custom_objects, missing = prepare_load(path, custom_objects, trusted=trusted)
         kwargs = {**missing, **kwargs}  # (what an older zip lacks: the values it was trained with)
+        if isinstance(kwargs.get("policy_kwargs"), dict):
+            kwargs["policy_kwargs"] = cls._completed_policy_kwargs(kwargs["policy_kwargs"], source.getvalue(),
+                                                                   custom_objects)
         # (the target lives in the policy's weights, loaded after SB3 sets the kwargs: set it after them)
         target = kwargs.pop("target_return", _UNSET)
         token = _LOADING.set(True)
@@ -948,11 +967,11 @@ class DT3(DRDT3):
 class DT(DRDT3):
     """Decision Transformer: GPT-2 blocks, no refiner, MSE action loss (Chen et al., 2021)."""
 
+    _policy_kwargs_defaults = {"sequence_model": "gpt"}
+
     def __init__(self, policy: str | type[SeqPolicy], env: GymEnv | str | None = None, dataset: Any = None, **kwargs: Any):
         kwargs.setdefault("refiner_type", None)
         kwargs.setdefault("dt3_loss", "l2")
         kwargs.setdefault("dt3_loss_reduction", "mean")  # DT's MSE: the mean over action dimensions too
-        policy_kwargs = dict(kwargs.pop("policy_kwargs", None) or {})
-        policy_kwargs.setdefault("sequence_model", "gpt")
-        kwargs["policy_kwargs"] = policy_kwargs
+        kwargs["policy_kwargs"] = {**self._policy_kwargs_defaults, **(kwargs.pop("policy_kwargs", None) or {})}
         super().__init__(policy, env, dataset, **kwargs)

@@ -445,6 +445,21 @@ def expected_rate(step: int, total: int, warmup: int, start: float = 1e-3, end: 
     return (start + (1.0 - progress) * (end - start)) * min(1.0, step / warmup)
 
 
+@pytest.mark.parametrize("cls", [DRDT3, DT])
+def test_load_takes_the_policy_kwargs_the_model_was_built_with(episodes, tmp_path, cls):
+    """As SB3's PPO.load(path, policy_kwargs=same) works: the sizes the data chose (the timestep table) and DT's
+    GPT-2 default are not the user's to repeat; a dict that differs is still refused."""
+    model = make_model(episodes, cls=cls)
+    model.learn(2, log_interval=None)
+    model.save(tmp_path / "m")
+    loaded = cls.load(tmp_path / "m", policy_kwargs=dict(TINY))
+    assert loaded.policy.max_timestep == model.policy.max_timestep
+    with pytest.raises(ValueError, match="policy kwargs"):
+        cls.load(tmp_path / "m", policy_kwargs={**TINY, "embed_dim": 2 * TINY["embed_dim"]})
+    with pytest.raises(ValueError, match="policy kwargs"):  # (a size the user gives is compared, not filled in)
+        cls.load(tmp_path / "m", policy_kwargs={**TINY, "max_timestep": model.policy.max_timestep + 1})
+
+
 def test_resume_after_load_continues_exactly(episodes, tmp_path):
     """A 40-step run with a decaying learning rate and a 30-step warm-up, checkpointed at step 20;
     the checkpoint loaded and trained for the last 20 steps == the 40 steps straight (dropout and
