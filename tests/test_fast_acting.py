@@ -94,7 +94,9 @@ def test_fast_path_matches_act(name):
             if deterministic:
                 exact = module_act(policy64, context, True, seed=7, dtype=th.float64)
                 own_error = float((ref - exact).abs().max())
-                assert float((fast - exact).abs().max()) <= 2 * own_error + 1e-6, (name, n_envs)
+                # (float32 rounding in another operation order: 1.8e-6 on a Zen 2 CPU's AVX2 kernels, session 16,
+                # against act's own 2.7e-7 there; a wrong operation is off by far more than 1e-5)
+                assert float((fast - exact).abs().max()) <= 2 * own_error + 4e-6, (name, n_envs)
 
 
 def test_stochastic_draws_follow_the_seed():

@@ -490,7 +490,7 @@ class TrajectoryBuffer:
         for name, value in (("batch_size", batch_size), ("context_len", context_len)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise DatasetError(f"{name} must be a positive int, got {value!r}.")
-        if rng is not None and not isinstance(rng, np.random.Generator):
+        if rng is not None and not callable(getattr(rng, "integers", None)):  # (a Generator, or one like it)
             raise DatasetError(f"rng must be a np.random.Generator (np.random.default_rng(seed)) or None, got "
                                f"{type(rng).__name__}.")
         rng = self._rng if rng is None else rng
