@@ -439,10 +439,8 @@ class DRDT3(BaseAlgorithm):
         return self._buffer
 
     def _init_from_buffer(self, buffer: TrajectoryBuffer) -> None:
-        """Check the dataset against the model's spaces; store statistics, reference scores and the
-        target return (the part of :meth:`setup_dataset` after loading)."""
-        buffer.check_env(self.observation_space, self.action_space)
-        check_actions_within(buffer.actions, self.action_space)
+        """Store statistics, reference scores and the target return from ``buffer`` (the part of
+        :meth:`setup_dataset` after loading and checking; every caller passes data that passed its checks)."""
         if buffer.max_timestep > self.policy.max_timestep and self.verbose >= 1:
             warnings.warn(
                 f"The dataset has episodes of {buffer.max_timestep} steps but the timestep embedding "

@@ -127,7 +127,9 @@ def test_untrained_weights_on_a_model_that_has_seen_data_take_the_data_again():
     model.set_parameters(initial)
     model.learn(2, log_interval=None)
     assert bool(model.policy.stats_initialized)
-    np.testing.assert_allclose(model.policy.obs_mean.numpy(), model._buffer.obs_mean)
+    # (the data's own mean over every step's observation, the final next-observation aside)
+    data_mean = np.concatenate([ep["observations"][:-1] for ep in toy_episodes()]).mean(axis=0)
+    np.testing.assert_allclose(model.policy.obs_mean.numpy(), data_mean, rtol=1e-5, atol=1e-6)
     assert model.target_return == pytest.approx(best, rel=1e-6)
     assert float(model.policy.target_return) == pytest.approx(best, rel=1e-6)
 

@@ -277,7 +277,6 @@ class TrajectoryBuffer:
         rewards64 = self.rewards.astype(np.float64)
         self._step_episode_end = np.repeat(episode_ends, self.episode_lengths)  # (N,) exclusive end
         # A reversed cumulative sum within each episode (differences of one cumulative sum over the whole dataset
-        # would lose an episode's small rewards after an earlier episode's large ones)
         # would lose an episode's small rewards after an earlier episode's large ones); one 2-D sum per distinct
         # episode length, so a million short episodes cost no Python loop over episodes
         rtg64 = np.empty(n_steps, dtype=np.float64)
