@@ -199,6 +199,14 @@ GRIDS: dict[str, dict] = {
         # and DT with the same windows (the fair control: one ingredient given to both sides)
         *[("dt_end", _HMR, s) for s in (0, 1, 2)],
     ]),
+    # session 17: the end-aligned windows on hopper-medium, against DT on the same build of the data. The seeded
+    # hopper-medium rollouts come out different on the AMD CPUs (normalised mean 47.5 against the Intel build's
+    # 48.8), so these runs are a table of their own (``--out benchmarks/results/amd_hm/scores.json``), never mixed
+    # with ``main``'s Intel hopper-medium runs; both sides here train on the same machine type and precision
+    "amd_hm": dict(steps=20_000, eval_every=2000, runs=[
+        *[(a, _HM, s) for s in (0, 1, 2) for a in ("dt", "drdt3_end")],
+        *[("drdt3", _HM, s) for s in (0, 1, 2)],
+    ]),
 }
 
 
