@@ -800,7 +800,9 @@ class DRDT3(BaseAlgorithm):
         """SB3's ``set_parameters`` (a zip or ``get_parameters()``'s dict). A model that has not seen its data
         yet (before the first ``learn`` or ``setup_dataset``) still has a guessed timestep table; it is
         first rebuilt at the incoming weights' size, so weights move into a fresh model built with the same
-        arguments."""
+        arguments. So are untrained weights (no observation statistics: a model's initial weights, taken
+        before its data resized the table) restored after ``learn``: the model is as it was before training,
+        the data's statistics and target taken again."""
         flags = None  # the source's target-return flags: a zip saves them; weights alone (a dict) do not
         if isinstance(load_path_or_dict, dict):
             params = load_path_or_dict
@@ -811,8 +813,17 @@ class DRDT3(BaseAlgorithm):
             flags = (rule, data.get("_target_return_applied", not rule))
         policy = params.get("policy") or {}
         table = policy.get("dt3.embed_timestep.weight")
-        if table is None or not self._timestep_table_is_a_guess() or table.shape[0] == self.policy.max_timestep:
+        untrained = not bool(policy.get("stats_initialized", True))
+        if table is None or table.shape[0] == self.policy.max_timestep:
             super().set_parameters(params, exact_match=exact_match, device=device)
+        elif not (self._timestep_table_is_a_guess() or (untrained and not getattr(self, "_max_timestep_given", False))):
+            raise ValueError(
+                f"These weights' timestep table has {table.shape[0]} rows but this model's has "
+                f"{self.policy.max_timestep} ("
+                + ("policy_kwargs=dict(max_timestep=...)" if getattr(self, "_max_timestep_given", False) else "sized by its dataset's "
+                   "longest episode") + f"). Build the model with policy_kwargs=dict(max_timestep={table.shape[0]}) "
+                f"to take them, or load the weights' own zip with {type(self).__name__}.load."
+            )
         else:
             old_policy, old_size = self.policy, self.policy_kwargs["max_timestep"]
             self._rebuild_policy(table.shape[0])

@@ -134,6 +134,37 @@ def test_untrained_weights_on_a_model_that_has_seen_data_take_the_data_again():
     assert float(model.policy.target_return) == pytest.approx(best, rel=1e-6)
 
 
+def test_initial_weights_taken_before_the_data_resized_the_table_restore_after_learn():
+    """A model given its dataset lazily has a guessed timestep table (1000 rows) until its data is seen, which
+    resizes it (8 rows). Its initial weights, restored after a learn, bring their own size: the model is the
+    initial one again (every tensor equal), with the data's statistics, and trains on. Trained weights of
+    another size are refused with the sizes and the fix, the model unchanged."""
+    model = make()
+    assert model.policy.max_timestep == 1000
+    start = model.get_parameters()
+    initial = {n: t.clone() for n, t in start["policy"].items()}
+    model.learn(2, log_interval=None)
+    assert model.policy.max_timestep == 8
+    model.set_parameters({**start, "policy": initial})
+    restored = model.policy.state_dict()
+    assert restored["dt3.embed_timestep.weight"].shape[0] == 1000
+    for name, tensor in initial.items():
+        if name not in ("stats_initialized", "obs_mean", "obs_std", "target_return"):
+            assert th.equal(restored[name], tensor), name
+    data_mean = np.concatenate([ep["observations"][:-1] for ep in toy_episodes()]).mean(axis=0)
+    np.testing.assert_allclose(model.policy.obs_mean.numpy(), data_mean, rtol=1e-5, atol=1e-6)
+    model.learn(2, log_interval=None)
+    assert np.isfinite(model.predict(ToyEnv().reset(seed=0)[0], deterministic=True)[0]).all()
+    other = make(policy_kwargs={**TINY, "max_timestep": 50})
+    other.learn(1, log_interval=None)
+    trained = make()
+    trained.learn(1, log_interval=None)
+    before = {n: t.clone() for n, t in trained.policy.state_dict().items()}
+    with pytest.raises(ValueError, match=r"50 rows but this model's has 8 .*max_timestep=50"):
+        trained.set_parameters(other.get_parameters())
+    assert all(th.equal(before[n], t) for n, t in trained.policy.state_dict().items())
+
+
 def test_target_return_lives_in_the_policy_buffer():
     model = make()
     assert model.target_return is None  # not chosen, no dataset yet
