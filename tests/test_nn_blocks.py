@@ -111,6 +111,52 @@ def test_block_mlp_appends_an_add_and_norm_mlp():
         torch.testing.assert_close(block(x, mask), ref * ln.weight + ln.bias, atol=1e-5, rtol=1e-5)
 
 
+def _ln(z: torch.Tensor, ln: torch.nn.LayerNorm) -> torch.Tensor:
+    mean, var = z.mean(-1, keepdim=True), z.var(-1, unbiased=False, keepdim=True)
+    return (z - mean) / torch.sqrt(var + ln.eps) * ln.weight + ln.bias
+
+
+def _perturbed(block: torch.nn.Module) -> torch.nn.Module:
+    with torch.no_grad():
+        for p in block.parameters():
+            p.add_(0.1 * torch.randn_like(p))  # (LayerNorms off their identity init too)
+    return block.double().eval()
+
+
+def test_attention_is_masked_softmax_attention():
+    """Multi-head attention written out: per head softmax(q k^T / sqrt(d)) v over the keys j <= i that are real
+    (and the query's own key), then the output projection."""
+    torch.manual_seed(0)
+    attn = _perturbed(CausalSelfAttention(D, NH, dropout=0.1))
+    x, mask = torch.randn(3, L, D, dtype=torch.float64), torch.arange(L) >= torch.tensor([[0], [5], [17]])
+    d = D // NH
+    q, k, v = (x @ attn.c_attn.weight.T + attn.c_attn.bias).split(D, dim=-1)
+    heads = []
+    for h in range(NH):
+        qh, kh, vh = (t[..., h * d:(h + 1) * d] for t in (q, k, v))
+        scores = qh @ kh.transpose(1, 2) / d**0.5
+        allowed = (mask[:, None, :] | torch.eye(L, dtype=torch.bool)) & torch.ones(L, L, dtype=torch.bool).tril()
+        heads.append(torch.softmax(scores.masked_fill(~allowed, float("-inf")), dim=-1) @ vh)
+    expected = torch.cat(heads, dim=-1) @ attn.c_proj.weight.T + attn.c_proj.bias
+    with torch.no_grad():
+        torch.testing.assert_close(attn(x, mask), expected, atol=1e-10, rtol=0)
+
+
+def test_block_orders_are_the_papers_post_norm_and_gpt2s_pre_norm():
+    """The Attention-TTT block (paper Fig. 2) is post-norm, x = LN_1(x + Attn(x)); LN_2(x + TTT(x)), and DT's
+    GPT-2 block pre-norm, x + Attn(LN_1 x), then + MLP(LN_2 x): each composed by hand from its sub-layers."""
+    torch.manual_seed(0)
+    x, mask = torch.randn(2, L, D, dtype=torch.float64), torch.arange(L) >= torch.tensor([[0], [7]])
+    block = _ttt_block()
+    block = _perturbed(block)
+    gpt = _perturbed(GPTBlock(D, NH, dropout=0.1))
+    with torch.no_grad():
+        h = _ln(x + block.attn(x, mask), block.ln_1)
+        torch.testing.assert_close(block(x, mask), _ln(h + block.ttt(h, mask), block.ln_2), atol=1e-10, rtol=0)
+        h = x + gpt.attn(_ln(x, gpt.ln_1), mask)
+        torch.testing.assert_close(gpt(x, mask), h + gpt.mlp(_ln(h, gpt.ln_2)), atol=1e-10, rtol=0)
+
+
 def test_attention_never_attends_to_padding():
     """Padded keys get exactly zero weight: real outputs are bitwise unchanged by garbage values."""
     attn = make("attention")

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from sb3_drdt3.nn import DiffusionRefiner, vp_beta_schedule
-from sb3_drdt3.nn.noise_approximator import AdaLNBlock, GatedMLP, NoiseApproximator, PlainMLP
+from sb3_drdt3.nn.noise_approximator import AdaLNBlock, GatedMLP, NoiseApproximator, PlainMLP, SinusoidalEmbedding
 
 A = 3
 
@@ -83,6 +83,83 @@ def test_in_context_init_outputs_zero():
     assert torch.equal(
         net(torch.randn(4, A), torch.tensor([1, 2, 3, 4]), torch.zeros(4, A)), torch.zeros(4, A)
     )
+
+
+def _ln(z: torch.Tensor, eps: float) -> torch.Tensor:
+    return (z - z.mean(-1, keepdim=True)) / torch.sqrt(z.var(-1, unbiased=False, keepdim=True) + eps)
+
+
+def _gelu(z: torch.Tensor) -> torch.Tensor:
+    return 0.5 * z * (1 + torch.erf(z / 2**0.5))
+
+
+def _silu(z: torch.Tensor) -> torch.Tensor:
+    return z / (1 + torch.exp(-z))
+
+
+def _lin(layer: torch.nn.Linear, z: torch.Tensor) -> torch.Tensor:
+    return z @ layer.weight.T + layer.bias
+
+
+@pytest.mark.parametrize("mlp", ["gated", "plain"])
+@pytest.mark.parametrize("conditioning", ["adaln", "in_context"])
+def test_noise_approximator_is_the_written_formula(mlp, conditioning):
+    """eps_theta written out by hand from its weights (all moved off their zero init), as the module
+    docstring and the paper's Fig. 2 state it: c = MLP([sin/cos(i), cond]); per block
+    h + gate * MLP(LN(h) (1 + scale) + shift) with the gated MLP Linear_out(GELU(Linear_a u) * Linear_b u)
+    (or Linear_out(GELU(Linear_in u))); the in-context ablation h + MLP(LN(h)) over Linear([x, c])."""
+    torch.manual_seed(0)
+    H, C, N = 8, 5, 6
+    net = NoiseApproximator(A, hidden_dim=H, n_blocks=2, mlp=mlp, conditioning=conditioning, freq_dim=6,
+                            cond_dim=C).double()
+    perturb(net, std=0.5)
+    x, cond, i = torch.randn(7, A, dtype=torch.float64), torch.randn(7, C, dtype=torch.float64), torch.randint(1, N, (7,))
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(3) / 3).double()  # (the module's buffer: built in fp32)
+    step = torch.cat((torch.sin(i[:, None] * freqs), torch.cos(i[:, None] * freqs)), dim=-1)
+    emb = net.cond_embed.mlp
+    c = _lin(emb[2], _silu(_lin(emb[0], torch.cat((step, cond), dim=-1))))
+
+    def mlp_of(block, u):
+        if mlp == "gated":
+            a, b = _lin(block.mlp.fc_in, u).chunk(2, dim=-1)
+            return _lin(block.mlp.fc_out, _gelu(a) * b)
+        return _lin(block.mlp.fc_out, _gelu(_lin(block.mlp.fc_in, u)))
+
+    with torch.no_grad():
+        if conditioning == "adaln":
+            h = _lin(net.x_embed, x)
+            for block in net.blocks:
+                shift, scale, gate = _lin(block.modulation[1], _silu(c)).chunk(3, dim=-1)
+                h = h + gate * mlp_of(block, _ln(h, 1e-6) * (1 + scale) + shift)
+            shift, scale = _lin(net.final.modulation[1], _silu(c)).chunk(2, dim=-1)
+            expected = _lin(net.final.linear, _ln(h, 1e-6) * (1 + scale) + shift)
+        else:
+            h = _lin(net.x_embed, torch.cat((x, c), dim=-1))
+            for block in net.blocks:
+                h = h + mlp_of(block, _ln(h, block.norm.eps) * block.norm.weight + block.norm.bias)
+            norm, out = net.final
+            expected = _lin(out, _ln(h, norm.eps) * norm.weight + norm.bias)
+        torch.testing.assert_close(net(x, i, cond), expected, atol=1e-10, rtol=0)
+        # (and the sampler's batched path: the conditions of every step at once, modulations precomputed)
+        steps = torch.arange(1, N, dtype=torch.long)
+        every = net.cond_embed.all_steps(steps, cond)
+        torch.testing.assert_close(every[i[0] - 1, 0], c[0], atol=1e-10, rtol=0)
+        torch.testing.assert_close(net.denoise(x, c, net.modulations(c)), expected, atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("freq_dim", [1, 15])
+def test_an_odd_step_embedding_ends_with_a_zero_column(freq_dim):
+    """DiT's convention for an odd embedding size: sin/cos of dim // 2 frequencies, then one zero."""
+    half = freq_dim // 2
+    emb = SinusoidalEmbedding(freq_dim)(torch.tensor([1, 4]))
+    assert emb.shape == (2, freq_dim) and torch.equal(emb[:, -1], torch.zeros(2))
+    if half:
+        args = torch.tensor([[1.0], [4.0]]) * torch.exp(-math.log(10000.0) * torch.arange(half) / half)
+        torch.testing.assert_close(emb[:, :-1], torch.cat((torch.sin(args), torch.cos(args)), dim=-1))
+    ref = DiffusionRefiner(2, freq_dim=freq_dim, hidden_dim=8)
+    assert torch.isfinite(ref.loss(torch.rand(3, 2) * 2 - 1, torch.rand(3, 2) * 2 - 1))
+    with pytest.raises(ValueError, match="freq_dim"):
+        SinusoidalEmbedding(0)
 
 
 @pytest.mark.parametrize("mlp", ["gated", "plain"])

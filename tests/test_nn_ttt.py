@@ -99,15 +99,20 @@ def test_dual_equals_primal_float64(inner, L, mb, padded):
         # the inner updates must matter, or this comparison would be vacuous
         layer.lr_bias.fill_(-1e4)
         frozen = layer(x, mask, form="dual")
-    torch.testing.assert_close(dual, primal, atol=1e-5, rtol=0)
+    torch.testing.assert_close(dual, primal, atol=1e-10, rtol=0)
     assert (dual - frozen).abs().max() > 1e-2
 
 
 @pytest.mark.parametrize("inner", ["ln_residual", "wx"])
 @pytest.mark.parametrize("L,mb", [(18, 18), (23, 8)])
 @pytest.mark.parametrize("padded", [False, True])
-def test_forms_match_naive_autograd_reference(inner, L, mb, padded):
+@pytest.mark.parametrize("clamped", [False, True])
+def test_forms_match_naive_autograd_reference(inner, L, mb, padded, clamped):
+    """``clamped``: every other in-chunk offset below -1/c, so those tokens' scale is clamped to 0."""
     layer = make_layer(inner, mb, seed=1)
+    if clamped:
+        with torch.no_grad():
+            layer.learnable_token_idx[1::2] = -1.5
     x = torch.randn(3, L, D, dtype=torch.float64)
     mask = left_pad_mask([L, L - 5, 2], L) if padded else None
     expected = naive_ttt(layer, x, mask)

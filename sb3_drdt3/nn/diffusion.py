@@ -33,7 +33,8 @@ class DiffusionRefiner(nn.Module):
         n_steps: diffusion steps N (paper: 5), VP schedule from ``beta_min``/``beta_max``.
         clip_denoised: clamp the predicted a^0 to [-1, 1] at every reverse step (Diffusion-QL).
         approximator_kwargs / **kwargs: merged and passed to :class:`NoiseApproximator`
-            (``hidden_dim``, ``n_blocks``, ``expansion``, ``mlp``, ``conditioning``, ``freq_dim``).
+            (``hidden_dim``, ``n_blocks``, ``expansion``, ``mlp``, ``conditioning``, ``freq_dim``,
+            ``cond_dim``).
 
     Reverse steps use the DDPM posterior q(a^{i-1} | a^i, a^0_hat) with its standard deviation
     (as DDPM / Diffusion-QL; the paper's Algorithm 2 writes ``beta_i * eps``), and no noise at i = 1.

@@ -33,6 +33,10 @@ class DT3Network(nn.Module):
             the paper, whose block has none (``"attention_ttt"`` only: GPT-2 blocks have theirs).
         max_timestep: size of the timestep table; larger timesteps are clamped to
             ``max_timestep - 1`` (and negative ones to 0).
+        dropout: dropout rate of the embeddings, attention, TTT / Mamba and MLP outputs.
+        ttt_inner: TTT's inner model, ``"ln_residual"`` (the official layer's ``x + LN(x W + b)``) or
+            ``"wx"`` (the paper's linear ``f``): :class:`sb3_drdt3.nn.TTTLinear`'s ``inner``.
+        ttt_base_lr: scale of TTT's learnable inner learning rate (its ``base_lr``).
 
     All actions are normalised to [-1, 1]; the policy maps them to the environment's bounds. (The
     network of the algorithms :class:`sb3_drdt3.DT3` / ``DRDT3``; ``SeqPolicy.dt3`` holds it.)
@@ -99,7 +103,8 @@ class DT3Network(nn.Module):
 
     @staticmethod
     def _init_weights(module: nn.Module) -> None:
-        """nanoGPT's init of the whole stack: N(0, 0.02) weights of every Linear and Embedding, zero biases.
+        """N(0, 0.02) weights of every Linear and Embedding, zero biases: nanoGPT's (and GPT-2's) base init,
+        without their extra 1/sqrt(2 n_layer) scaling of the residual projections (``c_proj``).
 
         (TTT-Linear and Mamba layers are reset with their own init afterwards; the refiner's DiT-style
         adaLN-Zero init is :meth:`sb3_drdt3.nn.NoiseApproximator.initialize_weights`.)

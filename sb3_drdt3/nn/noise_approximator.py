@@ -37,18 +37,24 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale_plus_one: torch.Tensor)
 
 
 class SinusoidalEmbedding(nn.Module):
-    """Fixed sinusoidal embedding of a diffusion step: (B,) -> (B, dim)."""
+    """Fixed sinusoidal embedding of a diffusion step: (B,) -> (B, dim) (an odd ``dim`` ends with a zero
+    column, as DiT's ``timestep_embedding``)."""
 
     def __init__(self, dim: int = 16, max_period: float = 10000.0) -> None:
         super().__init__()
-        half = dim // 2
+        if dim < 1:
+            raise ValueError(f"freq_dim must be a positive integer, got {dim!r}")
+        self.dim, half = dim, dim // 2
         self.register_buffer(
-            "freqs", torch.exp(-math.log(max_period) * torch.arange(half) / half), persistent=False
+            "freqs", torch.exp(-math.log(max_period) * torch.arange(half) / max(half, 1)), persistent=False
         )
 
     def forward(self, i: torch.Tensor) -> torch.Tensor:
         args = i.to(self.freqs.dtype)[:, None] * self.freqs[None]
-        return torch.cat((torch.sin(args), torch.cos(args)), dim=-1)
+        emb = torch.cat((torch.sin(args), torch.cos(args)), dim=-1)
+        if self.dim % 2:
+            emb = torch.cat((emb, emb.new_zeros(emb.shape[0], 1)), dim=-1)
+        return emb
 
 
 class ConditionEmbedder(nn.Module):
@@ -65,7 +71,7 @@ class ConditionEmbedder(nn.Module):
         return self.mlp(torch.cat((self.step_embed(i).to(coarse.dtype), coarse), dim=-1))
 
     def all_steps(self, steps: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
-        """The conditions of every step for every row: steps (N,), coarse (B,A) -> (N, B, hidden)."""
+        """The conditions of every step for every row: steps (N,), coarse (B,C) -> (N, B, hidden)."""
         N, B = steps.shape[0], coarse.shape[0]
         step = self.step_embed(steps).to(coarse.dtype)[:, None].expand(N, B, -1)
         return self.mlp(torch.cat((step, coarse.expand(N, B, -1)), dim=-1))

@@ -32,8 +32,8 @@ Deviations from the official layer (all deliberate):
 * chunks are aligned to the *end* of the sequence (the remainder chunk, if any, comes first, padded
   internally on the left with masked tokens), so that left padding never moves a chunk boundary.
   Together with the two points above, outputs at real positions are independent of any left
-  padding. For the default DT3 context (18 tokens, one chunk) this is identical to the official
-  layer.
+  padding. For the default DT3 context (18 tokens, one chunk) this is the official layer's dual
+  form (without its rotary embedding and convolution, above).
 
 Two computations of the same function are provided: ``form="dual"`` (matmuls only, the one to train
 with) and ``form="primal"`` (loops over tokens and materialises ``W`` per token; for checking).
@@ -46,11 +46,6 @@ import torch.nn.functional as F
 from torch import nn
 
 _LN_EPS = 1e-6
-
-
-def _layer_norm_heads(z: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """LayerNorm over the last dim with per-head affine. z (B,H,...,d); weight/bias (H,1,d)."""
-    return torch.addcmul(bias, weight, F.layer_norm(z, z.shape[-1:], eps=_LN_EPS))
 
 
 def _layer_norm_l2_grad(
