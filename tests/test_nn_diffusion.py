@@ -6,7 +6,13 @@ import pytest
 import torch
 
 from sb3_drdt3.nn import DiffusionRefiner, vp_beta_schedule
-from sb3_drdt3.nn.noise_approximator import AdaLNBlock, GatedMLP, NoiseApproximator, PlainMLP, SinusoidalEmbedding
+from sb3_drdt3.nn.noise_approximator import (
+    AdaLNBlock,
+    GatedMLP,
+    NoiseApproximator,
+    PlainMLP,
+    SinusoidalEmbedding,
+)
 
 A = 3
 
