@@ -7,9 +7,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.type_aliases import GymEnv
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
 
 from sb3_drdt3.data.d4rl import D4RL_REF_SCORES, d4rl_normalized_score
+from sb3_drdt3.wrappers import inner_reward_feedback
 
 __all__ = ["D4RL_REF_SCORES", "EvaluationResult", "evaluate", "reference_scores"]
 
@@ -40,12 +43,21 @@ class EvaluationResult:
 
 def reference_scores(model, env=None) -> tuple[float | None, float | None, str]:
     """``(ref_min, ref_max, source)``: the dataset's reference scores when it had them, else D4RL's
-    constants for the D4RL env families (hopper, halfcheetah, walker2d, ant), else ``(None, None, ...)``."""
+    constants for the D4RL env families (hopper, halfcheetah, walker2d, ant), else ``(None, None, ...)``.
+
+    ``env``: a gym env, VecEnv or env id (``None``: the model's env) whose id names the family."""
     ref_min, ref_max = getattr(model, "ref_min_score", None), getattr(model, "ref_max_score", None)
     if ref_min is not None and ref_max is not None:
         return float(ref_min), float(ref_max), "dataset reference scores"
     env = env if env is not None else model.get_env()
-    spec = env.get_attr("spec", indices=[0])[0] if env is not None else None
+    if isinstance(env, str):
+        import gymnasium as gym
+
+        spec = gym.spec(env)
+    elif isinstance(env, VecEnv):
+        spec = env.get_attr("spec", indices=[0])[0]
+    else:
+        spec = getattr(env, "spec", None)
     env_id = (getattr(spec, "id", "") or "").lower()
     family = env_id.split("-")[0]
     if family in D4RL_REF_SCORES:
@@ -88,11 +100,7 @@ def evaluate(
     with model._target_return_kept():  # (the model's target, and whether the paper's rule holds, as they were)
         for target in targets:
             model.set_target_return(float(target))
-            returns, lengths = evaluate_policy(
-                model, venv, n_eval_episodes=n_episodes, deterministic=deterministic,
-                return_episode_rewards=True, warn=False,
-            )
-            returns, lengths = np.asarray(returns, dtype=np.float64), np.asarray(lengths)
+            returns, lengths = _evaluate_raw(model, venv, n_episodes, deterministic)
             norm = None if ref_min is None else d4rl_normalized_score(returns, ref_min, ref_max)
             results.append(
                 EvaluationResult(
@@ -107,3 +115,32 @@ def evaluate(
                 )
             )
     return results[0] if target_returns is None else results
+
+
+def _evaluate_raw(model, venv: VecEnv, n_episodes: int, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
+    """SB3's ``evaluate_policy`` episode returns and lengths, the returns always the env's own rewards.
+
+    With a ``Monitor`` / ``VecMonitor`` in the chain SB3 reports its episode records. Without one it sums the
+    rewards ``venv.step`` returns, which a ``VecNormalize(norm_reward=True)`` has scaled: the returns are then
+    summed here from the rewards the policy's reward feedback attaches (the innermost ``VecNormalize``'s
+    original rewards, see :class:`~sb3_drdt3.wrappers.VecRewardFeedback`), per env over the same episodes.
+    """
+    monitored = is_vecenv_wrapped(venv, VecMonitor) or venv.env_is_wrapped(Monitor)[0]  # (SB3's own test)
+    feedback = None if monitored else inner_reward_feedback(venv)
+    raw: list[float] = []
+    running = np.zeros(venv.num_envs)
+
+    def add_raw_reward(local_vars: dict, _globals: dict) -> None:
+        i = local_vars["i"]
+        running[i] += feedback.last_rewards[i]  # type: ignore[union-attr]
+        if local_vars["done"]:
+            raw.append(float(running[i]))
+            running[i] = 0.0
+
+    returns, lengths = evaluate_policy(
+        model, venv, n_eval_episodes=n_episodes, deterministic=deterministic, return_episode_rewards=True,
+        warn=False, callback=None if feedback is None else add_raw_reward,
+    )
+    if feedback is not None:
+        returns = raw
+    return np.asarray(returns, dtype=np.float64), np.asarray(lengths)

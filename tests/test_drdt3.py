@@ -937,6 +937,36 @@ def test_evaluate_reports_raw_and_normalised_scores(episodes):
     assert reference_scores(hopper) == (*D4RL_REF_SCORES["hopper"], "D4RL constants for hopper")
 
 
+def test_evaluate_reports_the_envs_own_returns_under_vec_normalize(episodes):
+    """Without a Monitor in the chain, SB3's evaluate_policy sums the rewards step() returns, which a
+    VecNormalize(norm_reward=True) has scaled. evaluate() reports the env's own returns: those SB3's Monitor
+    records for the same episodes. reference_scores takes a plain gym env or an env id as evaluate() does."""
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_drdt3.evaluation import D4RL_REF_SCORES, evaluate, reference_scores
+
+    model = make_model(episodes)
+    model.learn(5)
+
+    def chain(monitor: bool) -> VecNormalize:
+        venv = VecNormalize(DummyVecEnv([lambda: Monitor(ToyTargetEnv()) if monitor else ToyTargetEnv()] * 2),
+                            norm_obs=False, norm_reward=True, gamma=0.9)
+        venv.seed(3)
+        return venv
+
+    own = evaluate(model, chain(True), n_episodes=4)
+    bare = evaluate(model, chain(False), n_episodes=4)
+    np.testing.assert_allclose(bare.returns, own.returns, rtol=1e-6)
+    np.testing.assert_array_equal(bare.lengths, own.lengths)
+    scaled, _ = evaluate_policy(model, model.wrap_env(chain(False)), n_eval_episodes=4, return_episode_rewards=True,
+                                warn=False)
+    assert np.abs(np.asarray(scaled) - own.returns).max() > 0.5  # (what SB3 alone reports there)
+    hopper = gym.make("Hopper-v5")
+    for env in (hopper, "Hopper-v5"):
+        assert reference_scores(make_model(episodes), env) == (*D4RL_REF_SCORES["hopper"], "D4RL constants for hopper")
+
+
 def test_sb3_progress_bar_counts_gradient_steps_and_episode_callbacks_are_refused(episodes, monkeypatch, tmp_path):
     """SB3's ProgressBarCallback advances by n_envs per call; passed in callback= (alone or in a list) it
     advances once per gradient step, as progress_bar=True does. StopTrainingOnMaxEpisodes could never fire."""
