@@ -113,6 +113,22 @@ class GradientStepProgressBar(ProgressBarCallback):
         return True
 
 
+
+def _check_number(name: str, value: Any, what: str, *, low: float | None = 0.0, strict: bool = True,
+                  integer: bool = False) -> None:
+    """Refuse a constructor argument that is not a finite number (an int with ``integer``) above ``low`` (or at
+    it, unless ``strict``; ``None``: any). Strings are refused, not parsed: YAML 1.1 reads ``1e-4`` as text."""
+    kinds = (int, np.integer) if integer else (int, float, np.integer, np.floating)
+    bad = isinstance(value, bool) or not isinstance(value, kinds) or not np.isfinite(value)
+    if not bad and low is not None:
+        bad = value <= low if strict else value < low
+    if bad:
+        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
+        yaml = " (in a YAML file write 1.0e3, not 1e3, which YAML reads as a string)" if isinstance(value, str) else ""
+        kind = "an int" if integer else "a finite number"
+        raise ValueError(f"{name} must be {kind}{bound}, got {value!r}{yaml} ({what}).")
+
+
 class DRDT3(BaseAlgorithm):
     """Diffusion-Refined Decision Test-Time Training (Huang et al., TMLR 2025).
 
@@ -220,13 +236,15 @@ class DRDT3(BaseAlgorithm):
         if isinstance(context_len, bool) or not isinstance(context_len, (int, np.integer)) or context_len < 1:
             raise ValueError(f"context_len (K, the steps of history the model sees) must be an int >= 1, got "
                              f"{context_len!r} (the paper and this package use 6).")
-        for name, value in (("return_scale", return_scale), ("rtg_scale_factor", rtg_scale_factor)):
-            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value) \
-                    or value <= 0:
-                what = ("returns-to-go are divided by it" if name == "return_scale"
-                        else "eta: the target return is eta x the best dataset return")
-                yaml = " (in a YAML file write 1.0e3, not 1e3, which YAML reads as a string)" if isinstance(value, str) else ""
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}{yaml} ({what}).")
+        _check_number("return_scale", return_scale, "returns-to-go are divided by it")
+        _check_number("rtg_scale_factor", rtg_scale_factor, "eta: the target return is eta x the best dataset return")
+        _check_number("dt3_loss_coef", dt3_loss_coef, "zeta, the weight of the DT3 loss", strict=False)
+        _check_number("weight_decay", weight_decay, "AdamW's weight decay", strict=False)
+        _check_number("max_grad_norm", max_grad_norm, "the gradient-norm clip")
+        _check_number("warmup_steps", warmup_steps, "gradient steps of learning-rate warm-up", strict=False, integer=True)
+        if target_return is not None:
+            _check_number("target_return", target_return, "the return-to-go episodes start from; None: the paper's "
+                          "rule", low=None)
         if refiner_type == "diffusion" and (isinstance(n_diffusion_steps, bool)
                                             or not isinstance(n_diffusion_steps, (int, np.integer))
                                             or n_diffusion_steps < 1):

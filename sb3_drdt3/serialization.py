@@ -613,12 +613,15 @@ def _yaml_loader() -> type:
     import yaml
 
     class ZooConfigLoader(yaml.SafeLoader):
-        """PyYAML's SafeLoader plus the two Python tags rl-zoo's ``args.yml``/``config.yml`` hold.
+        """PyYAML's SafeLoader plus the Python tags rl-zoo's ``args.yml``/``config.yml`` hold.
 
         rl-zoo writes them with ``yaml.dump`` of an ``OrderedDict`` (tag
-        ``!!python/object/apply:collections.OrderedDict``), with tuples as ``!!python/tuple``, and
-        reads them back with ``yaml.UnsafeLoader``, which builds any Python object a file names.
-        This loader builds those two and refuses every other ``!!python/...`` tag.
+        ``!!python/object/apply:collections.OrderedDict``), with tuples as ``!!python/tuple`` and the
+        classes ``-params`` evaluated (``policy_kwargs:dict(optimizer_class=th.optim.Adam)``) as
+        ``!!python/name:torch.optim.adam.Adam``, and reads them back with ``yaml.UnsafeLoader``, which
+        builds any Python object a file names. This loader builds OrderedDicts, tuples and the classes a
+        model zip may hold (the same allow-list as :func:`load`: torch optimizers, ``SeqPolicy``
+        subclasses, gymnasium spaces), and refuses every other ``!!python/...`` tag.
         """
 
     def ordered_dict(loader: yaml.SafeLoader, node: yaml.Node) -> Any:
@@ -634,6 +637,16 @@ def _yaml_loader() -> type:
     def python_tuple(loader: yaml.SafeLoader, node: yaml.Node) -> tuple:
         return tuple(loader.construct_sequence(node, deep=True))
 
+    def python_name(loader: yaml.SafeLoader, suffix: str, node: yaml.Node) -> type:
+        module, _, attr = suffix.rpartition(".")
+        cls = _allowed_class(module, attr) if module and attr else None
+        if cls is None:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"python/name:{suffix} is not a class a model may hold (a torch optimizer, a SeqPolicy, "
+                "a gymnasium space)", node.start_mark)
+        return cls
+
+    ZooConfigLoader.add_multi_constructor("tag:yaml.org,2002:python/name:", python_name)
     ZooConfigLoader.add_constructor("tag:yaml.org,2002:python/object/apply:collections.OrderedDict", ordered_dict)
     ZooConfigLoader.add_constructor("tag:yaml.org,2002:python/tuple", python_tuple)
     return ZooConfigLoader
@@ -655,7 +668,8 @@ def load_zoo_yaml(source: Any, name: str | None = None) -> Any:
 
     :param source: a path (str or ``os.PathLike``), an open text file, or YAML text (give ``name``).
     :param name: what ``source`` is, for messages (default: the path, or the file's ``name``).
-    :raises ValueError: the file asks for a Python object other than an OrderedDict or a tuple.
+    :raises ValueError: the file asks for a Python object other than an OrderedDict, a tuple or a class
+        a model may hold.
     """
     import yaml
 
@@ -667,9 +681,10 @@ def load_zoo_yaml(source: Any, name: str | None = None) -> Any:
         return yaml.load(source, Loader=zoo_config_loader())  # noqa: S506 - a SafeLoader subclass
     except yaml.constructor.ConstructorError as error:
         raise ValueError(
-            f"{name} asks YAML to build a Python object ({error.problem}), which rl-zoo's own args.yml and "
-            "config.yml never need beyond OrderedDicts and tuples; it is not read, as building it could "
-            "run code. Check where the file came from, or regenerate it by training again."
+            f"{name} asks YAML to build a Python object ({error.problem}); only OrderedDicts, tuples and the "
+            "classes a model may hold (torch optimizers, SeqPolicy subclasses, gymnasium spaces; import a custom "
+            "one first) are built, as building others could run code. Check where the file came from: "
+            "sb3_drdt3.train writes no other."
         ) from error
 
 

@@ -112,7 +112,8 @@ __all__ = [
 OFFLINE_ALGOS: dict[str, type[DRDT3]] = {"drdt3": DRDT3, "dt3": DT3, "dt": DT}
 
 #: Optuna search space of ``-optimize``. A list is a categorical choice; a mapping
-#: ``{low, high, log}`` a float range. A YAML entry's ``search_space`` overrides single parameters
+#: ``{low, high, log}`` a range (of integers for ``batch_size``, ``context_len``, ``embed_dim`` and
+#: ``n_diffusion_steps``, whose bounds and choices must be whole numbers; of floats otherwise). A YAML entry's ``search_space`` overrides single parameters
 #: (``null`` removes one from the search: the YAML value is used). Every value must be a number; a string
 #: that spells one (PyYAML reads ``1e-4`` as the string '1e-4') is read as that number.
 DEFAULT_SEARCH_SPACE: dict[str, Any] = {
@@ -128,6 +129,8 @@ DEFAULT_SEARCH_SPACE: dict[str, Any] = {
 _REFINER_PARAMS = ("dt3_loss_coef", "n_diffusion_steps")
 # Parameters that go into policy_kwargs rather than the constructor.
 _POLICY_PARAMS = ("embed_dim",)
+# Integer parameters: their ranges are sampled with suggest_int, their bounds and choices must be integers.
+_INT_PARAMS = ("batch_size", "context_len", "embed_dim", "n_diffusion_steps")
 
 
 def register_envs() -> None:
@@ -152,6 +155,16 @@ def _number(name: str, value: Any) -> float | int:
     return value
 
 
+def _integer(name: str, value: float | int) -> int:
+    """An integer parameter's bound or choice: an integral number (``64``, ``'1e2'``), else refused."""
+    if float(value) != int(value):
+        raise ValueError(
+            f"search_space[{name!r}]: {value!r} is not an integer ({name} is a whole number; a range of it is "
+            "sampled as integers, e.g. {low: 2, high: 20})."
+        )
+    return int(value)
+
+
 def _check_distribution(name: str, dist: Any) -> dict[str, Any] | list[Any]:
     """``dist`` checked and with numeric values: a non-empty list of choices or a ``{low, high, log}`` range."""
     if isinstance(dist, Mapping):
@@ -161,7 +174,8 @@ def _check_distribution(name: str, dist: Any) -> dict[str, Any] | list[Any]:
                 f"search_space[{name!r}] = {dict(dist)!r}: a range needs exactly the keys low, high and optionally "
                 "log, e.g. {low: 1.0e-5, high: 1.0e-3, log: true}."
             )
-        low, high = float(_number(name, dist["low"])), float(_number(name, dist["high"]))
+        low, high = _number(name, dist["low"]), _number(name, dist["high"])
+        low, high = (_integer(name, low), _integer(name, high)) if name in _INT_PARAMS else (float(low), float(high))
         log = dist.get("log", False)
         if log not in (True, False):  # (0 and 1 too, as Optuna takes them)
             raise ValueError(f"search_space[{name!r}]: log must be true or false, got {log!r}.")
@@ -174,7 +188,8 @@ def _check_distribution(name: str, dist: Any) -> dict[str, Any] | list[Any]:
     if isinstance(dist, (list, tuple)):
         if not dist:
             raise ValueError(f"search_space[{name!r}] is an empty list: give at least one choice, or null to keep the YAML value.")
-        return [_number(name, value) for value in dist]
+        choices = [_number(name, value) for value in dist]
+        return [_integer(name, value) for value in choices] if name in _INT_PARAMS else choices
     raise ValueError(f"search_space[{name!r}] must be a list of choices or a {{low, high, log}} mapping, got {dist!r}.")
 
 
@@ -196,7 +211,8 @@ def _search_space(search_space: dict[str, Any] | None, with_refiner: bool) -> di
 def _suggest(trial: optuna.Trial, name: str, dist: dict[str, Any] | list[Any]) -> Any:
     """One trial value of a distribution checked by :func:`_check_distribution`."""
     if isinstance(dist, dict):
-        return trial.suggest_float(name, dist["low"], dist["high"], log=dist["log"])
+        suggest = trial.suggest_int if name in _INT_PARAMS else trial.suggest_float
+        return suggest(name, dist["low"], dist["high"], log=dist["log"])
     return trial.suggest_categorical(name, list(dist))
 
 

@@ -833,13 +833,28 @@ def test_bad_context_len_is_named(episodes, k):
 
 @pytest.mark.parametrize("name, value", [("return_scale", 0.0), ("return_scale", -1000.0), ("return_scale", float("nan")),
                                          ("rtg_scale_factor", 0), ("rtg_scale_factor", float("inf")),
-                                         ("n_diffusion_steps", 0), ("n_diffusion_steps", 2.5)])
+                                         ("n_diffusion_steps", 0), ("n_diffusion_steps", 2.5),
+                                         # (YAML 1.1 reads 1e-4 as a string: it failed deep in torch or the loop)
+                                         ("weight_decay", "1e-4"), ("weight_decay", -0.1), ("dt3_loss_coef", "2e-1"),
+                                         ("dt3_loss_coef", float("nan")), ("max_grad_norm", "1e0"),
+                                         ("max_grad_norm", 0.0), ("warmup_steps", "1e1"), ("warmup_steps", 10.5),
+                                         ("warmup_steps", -1), ("target_return", "3.6e3"),
+                                         ("target_return", float("inf"))])
 def test_bad_scales_and_diffusion_steps_are_named(episodes, name, value):
     # (return_scale=0 used to train to NaN weights, n_diffusion_steps=0 to end in a ZeroDivisionError)
-    with pytest.raises(ValueError, match=name):
+    yaml_hint = "in a YAML file write 1.0e3" if isinstance(value, str) else ""
+    with pytest.raises(ValueError, match=f"{name} .*must be .*{yaml_hint}"):
         make_model(episodes, **{name: value})
     if name == "n_diffusion_steps":
         make_model(episodes, cls=DT3, **{name: value})  # (no refiner: the number is unused, as before)
+
+
+def test_edge_values_of_the_numeric_arguments_are_taken(episodes):
+    """The bounds the checks draw: no decay, no warm-up, a zero DT3 weight and a negative target are valid."""
+    model = make_model(episodes, weight_decay=0, warmup_steps=0, dt3_loss_coef=0.0, target_return=-5.0,
+                       max_grad_norm=np.float32(1.0))
+    model.learn(2)
+    assert model.target_return == -5.0
 
 
 def test_bad_input_errors(episodes):

@@ -322,7 +322,18 @@ def test_zoo_run_files_are_read_without_unsafe_yaml(tmp_path):
     (tmp_path / "args.yml").write_text(yaml.dump(args))  # exactly how rl-zoo writes it
     loaded = load_zoo_yaml(tmp_path / "args.yml")
     assert loaded == args and isinstance(loaded, OrderedDict) and loaded["env_kwargs"]["size"] == (2, 3)
+    # rl-zoo's -params evaluates its values: a class there (a documented option) is dumped as python/name
+    import torch as th
+
+    with_class = OrderedDict(policy_kwargs=dict(embed_dim=16, optimizer_class=th.optim.Adam))
+    (tmp_path / "config.yml").write_text(yaml.dump(with_class))
+    assert "!!python/name:torch.optim.adam.Adam" in (tmp_path / "config.yml").read_text()
+    assert load_zoo_yaml(tmp_path / "config.yml")["policy_kwargs"]["optimizer_class"] is th.optim.Adam
     marker = tmp_path / "pwned"
+    for other in ("os.system", "builtins.eval", "subprocess.Popen", "collections.OrderedDict"):
+        (tmp_path / "config.yml").write_text(f"f: !!python/name:{other} ''\n")
+        with pytest.raises(ValueError, match=f"python/name:{other} is not a class a model may hold"):
+            load_zoo_yaml(tmp_path / "config.yml")
     evil = f"!!python/object/apply:os.system ['touch {marker}']\n"
     (tmp_path / "config.yml").write_text(evil)
     with pytest.raises(ValueError, match="config.yml.*Python object"):
