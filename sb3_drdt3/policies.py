@@ -542,8 +542,8 @@ _checked_context = seq_context.checked_context
 _MISSING_REWARDS = (
     "DRDT3 needs the previous step's reward to update the return-to-go, but the "
     "observation carries none. Wrap the env you evaluate on with `model.wrap_env(env)` "
-    "(EvalCallback envs and the model's own env are wrapped for you), or pass "
-    "`rewards=` to `model.predict` in a hand-written loop."
+    "(EvalCallback envs and the model's own env are wrapped for you; a policy used on its own: "
+    "`VecRewardFeedback(vec_env)` from sb3_drdt3), or pass `rewards=` to `predict` in a hand-written loop."
 )
 
 

@@ -73,7 +73,8 @@ def test_main_passes_its_command(monkeypatch):
 
 
 def test_a_run_writes_its_record(minari_tmp, tmp_path, monkeypatch, capsys):
-    """A tiny run on a local Minari dataset (--dataset) writes quickstart.json with the table it printed.
+    """A tiny run on a local Minari dataset (--dataset) writes quickstart.json with the table it printed (the
+    behaviour row: the dataset's own mean return).
 
     On a CPU without bf16 (faked here, so the test means the same on every machine) it trains in fp32 and says
     so once, instead of each model warning that the bf16 it was asked for is missing."""
@@ -87,7 +88,8 @@ def test_a_run_writes_its_record(minari_tmp, tmp_path, monkeypatch, capsys):
             curve_points=1, curve_episodes=1,
         )
     assert not [w for w in caught if "precision=" in str(w.message)]
-    assert "Training precision: fp32 (no bf16 on this test CPU)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "Training precision: fp32 (no bf16 on this test CPU)" in printed
     saved = json.loads((out / "quickstart.json").read_text())
     assert saved["command"] == (
         f"python -m sb3_drdt3 quickstart --dataset test/pendulum/random-v0 --env Pendulum-v1 --steps 2 "
@@ -97,6 +99,13 @@ def test_a_run_writes_its_record(minari_tmp, tmp_path, monkeypatch, capsys):
     assert set(saved["results"]) == {"behaviour data", "DT", "DRDT3"}
     for name, row in rows.items():
         assert saved["results"][name]["return"] == pytest.approx(row["return"])
+        line = next(line for line in printed.splitlines() if line.startswith(name))  # the printed table's row
+        assert f"{row['return']:.1f}" == line[len(name):].split()[0]
+    # the behaviour row is the dataset's mean episode return, read here from the Minari dataset itself
+    import minari
+
+    returns = [float(np.sum(ep.rewards)) for ep in minari.load_dataset("test/pendulum/random-v0").iterate_episodes()]
+    assert saved["results"]["behaviour data"]["return"] == pytest.approx(np.mean(returns), rel=1e-6)
     assert saved["wall_s"] > 0 and saved["settings"]["steps"] == 2 and saved["settings"]["precision"] == "fp32"
     # The warm-up fits the run (the library's 10,000 steps would keep the rate at steps / 10,000 of its value).
     model = DT.load(out / "dt_model.zip")

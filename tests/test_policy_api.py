@@ -121,8 +121,9 @@ def test_window_mask_marks_the_last_lengths_slots() -> None:
 
 def test_predict_without_the_state_mid_episode_warns_once() -> None:
     """``action, _ = model.predict(obs)`` in a loop (SB3's feed-forward habit) restarts the context at
-    every step: the first such call after a step (non-zero previous rewards, no episode start) warns,
-    once; passing the state back, as evaluate_policy does, or asking for episode starts never warns."""
+    every step: the second such call in a row mid-episode (non-zero previous rewards, no episode start) warns,
+    once (one alone is a loop resetting the state at an episode's end); passing the state back, as
+    evaluate_policy does, or asking for episode starts never warns."""
     import warnings
 
     obs_space, act_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32), gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
