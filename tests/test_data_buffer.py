@@ -24,7 +24,8 @@ def split_episodes(data: dict) -> list[dict]:
                     "observations": data["observations"][sl],
                     "actions": data["actions"][sl],
                     "rewards": data["rewards"][sl],
-                    "terminated": bool(data["terminals"][t]),
+                    # (per-step flags under D4RL's name, as an episode dict may carry them)
+                    "terminals": np.asarray(data["terminals"][sl], dtype=bool),
                 }
             )
             start = t + 1
@@ -67,7 +68,7 @@ def test_derived_arrays_match_brute_force(data, buffer):
         starts.append(position)
         lengths.append(n)
         returns.append(sum(float(r) for r in episode["rewards"]))
-        terms.append(episode["terminated"])
+        terms.append(bool(episode["terminals"][-1]))
         position += n
     np.testing.assert_allclose(buffer.returns_to_go, rtg, rtol=1e-5, atol=1e-4)
     np.testing.assert_array_equal(buffer.timesteps, timesteps)
@@ -81,6 +82,28 @@ def test_derived_arrays_match_brute_force(data, buffer):
     np.testing.assert_allclose(buffer.obs_mean, data["observations"].mean(0), rtol=1e-5)
     np.testing.assert_allclose(buffer.obs_std, data["observations"].std(0) + 1e-6, rtol=1e-5)
     assert (buffer.obs_dim, buffer.act_dim) == (4, 2)
+
+
+def test_episode_lists_are_read_as_flat_arrays_are(data, buffer):
+    """The same data as a list of episodes gives the same buffer (termination flags included, from per-step
+    D4RL 'terminals'); its inferred space fits a Dict env of as many flat features, as flat arrays' does; and a
+    malformed episode 0 gets the errors any other episode gets."""
+    episodes = split_episodes(data)
+    as_list = load_trajectories(episodes)
+    np.testing.assert_array_equal(as_list.terminations, buffer.terminations)
+    assert buffer.terminations.any() and not buffer.terminations.all()
+    np.testing.assert_array_equal(as_list.returns_to_go, buffer.returns_to_go)
+    goal_env = spaces.Dict({"observation": spaces.Box(-np.inf, np.inf, (3,)),
+                            "desired_goal": spaces.Box(-np.inf, np.inf, (1,))})
+    for source in (buffer, as_list):
+        source.check_env(goal_env, spaces.Box(-10.0, 10.0, (2,)))
+    with pytest.raises(DatasetError, match="Episode 0 is a tuple"):
+        load_trajectories([tuple(episodes[0].values()), episodes[1]])
+    with pytest.raises(DatasetError, match=r"Episode 0 lacks the key\(s\) \['observations'\]"):
+        load_trajectories([{k: v for k, v in episodes[0].items() if k != "observations"}, episodes[1]])
+    one_d = dict(episodes[1], actions=episodes[1]["actions"][:, 0])
+    with pytest.raises(DatasetError, match=r"Episode 1's actions have shape .*as in episode 0.*reshape\(-1, 1\)"):
+        load_trajectories([episodes[0], one_d])
 
 
 @pytest.mark.parametrize("context_len", [1, 6, 20])
@@ -431,7 +454,7 @@ def test_check_env_mismatches(rng):
         buffer.check_env(dict_space, act_space)
     # Against a real env (Pendulum: obs (3,), actions [-2, 2]) and a wrong one.
     buffer.check_env(gym.make("Pendulum-v1").observation_space, gym.make("Pendulum-v1").action_space)
-    with pytest.raises(DatasetError, match="MountainCar|Box"):
+    with pytest.raises(DatasetError, match=r"observation space Box\(.*\(3,\).* but the environment has Box\(.*\(2,\)"):
         env = gym.make("MountainCarContinuous-v0")
         buffer.check_env(env.observation_space, env.action_space)
 

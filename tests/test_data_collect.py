@@ -342,6 +342,57 @@ def test_replay_npz_and_errors(minari_tmp, tmp_path, make_d4rl_arrays):
         replay_buffer_to_minari({k: v[:0] for k, v in data.items()}, "test/nope-v0", "Pendulum-v1")
 
 
+def test_replay_data_the_loaders_would_refuse_is_refused_before_anything_is_written(minari_tmp, make_d4rl_arrays):
+    """replay_buffer_to_minari applies the loaders' checks (flags of booleans or 0/1, 1-D rewards, finite numbers,
+    the next observations' shape) and collect_dataset's action bounds, so it never writes a dataset that
+    load_trajectories refuses or reads differently (a 0.5 terminal used to split an episode there)."""
+    data = make_d4rl_arrays(n_episodes=6, obs_dim=3, act_dim=1, seed=3)
+    data["actions"] = np.clip(data["actions"], -1.0, 1.0)
+
+    def with_value(name, step, value):
+        array = data[name].astype(np.float64 if name != "terminals" else np.float32).copy()
+        array[step] = value
+        return {**data, name: array}
+
+    cases = [  # (data, message, whether load_trajectories(data) refuses it too)
+        (with_value("terminals", 5, 0.5), r"terminals must hold booleans \(or 0/1\)", True),
+        (with_value("rewards", 4, np.nan), r"rewards hold NaN/inf in 1 step\(s\), the first at step 4", True),
+        (with_value("observations", 2, np.inf), r"observations hold NaN/inf .* at step 2", True),
+        (with_value("observations", 2, 1e39), "beyond float32's range", True),
+        (with_value("actions", 7, 7.0), r"action at step 7, \[7.0\], lies outside the env's action bounds", False),
+        ({**data, "rewards": data["rewards"].reshape(-1, 1)}, r"rewards have shape \(\d+, 1\).*reshape\(-1\)", True),
+        ({**data, "next_observations": data["next_observations"][:, :2]}, r"observations have shape \(2,\) per step",
+         False),
+    ]
+    for bad, match, loader_refuses in cases:
+        with pytest.raises(DatasetError, match=match):
+            replay_buffer_to_minari(bad, "test/refused-v0", "Pendulum-v1")
+        assert "test/refused-v0" not in minari.list_local_datasets()
+        if loader_refuses:
+            with pytest.raises(DatasetError):
+                load_trajectories(bad)
+    replay_buffer_to_minari(data, "test/accepted-v0", "Pendulum-v1")  # (the same data without the defect)
+
+
+def test_a_minari_dataset_with_column_rewards_names_its_shape(minari_tmp):
+    """(L, 1) rewards per episode (minari.create_dataset_from_buffers takes them) are refused with their shape and
+    the fix, not called a damaged file that a rebuild would repair."""
+    from minari.data_collector import EpisodeBuffer
+
+    from sb3_drdt3.data._minari import write_dataset
+
+    env = gym.make("Pendulum-v1")
+    rng = np.random.default_rng(0)
+    episodes = [EpisodeBuffer(id=i, observations=rng.normal(size=(6, 3)).astype(np.float32),
+                              actions=rng.uniform(-2, 2, size=(5, 1)).astype(np.float32),
+                              rewards=rng.normal(size=(5, 1)), terminations=np.zeros(5, bool),
+                              truncations=np.eye(5, dtype=bool)[-1]) for i in range(2)]
+    write_dataset("test/column-rewards-v0", episodes, env=env.spec, observation_space=env.observation_space,
+                  action_space=env.action_space)
+    with pytest.raises(DatasetError, match=r"rewards have shape \(5, 1\), expected \(5,\).*reshape\(-1\)"):
+        load_trajectories("test/column-rewards-v0")
+
+
 # ---------------------------------------------------------------------------- concatenation
 def test_concatenate_datasets(minari_tmp):
     collect_dataset(

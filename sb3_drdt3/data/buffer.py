@@ -369,8 +369,7 @@ class TrajectoryBuffer:
                 "The list of episodes is empty: there is nothing to learn from. Collect data first, e.g. with "
                 "sb3_drdt3.data.collect_dataset."
             )
-        if observation_space is None:
-            observation_space = _infer_observation_space(episodes[0].get("observations"))
+        inferred = observation_space is None  # (then from episode 0, once it is checked to be an episode)
         obs_parts, act_parts, rew_parts, lengths, terms = [], [], [], [], []
         act_shape = None if action_space is None else tuple(action_space.shape)
         for i, episode in enumerate(episodes):
@@ -382,6 +381,8 @@ class TrajectoryBuffer:
                     f"Episode {i} lacks the key(s) {missing} (it has {sorted(episode.keys())}). Each episode needs "
                     "'observations', 'actions' and 'rewards'."
                 )
+            if observation_space is None:
+                observation_space = _infer_observation_space(episode["observations"])
             rewards = np.asarray(episode["rewards"])
             if rewards.ndim != 1:
                 raise DatasetError(f"Episode {i}: rewards must be 1-D (T,), got shape {rewards.shape}.")
@@ -391,10 +392,16 @@ class TrajectoryBuffer:
             actions = np.asarray(episode["actions"])
             if act_shape is None:
                 act_shape = tuple(actions.shape[1:])
-            if actions.shape != (length, *act_shape):
+            if actions.ndim == 0 or actions.shape[0] != length:
                 raise DatasetError(
-                    f"Length mismatch in episode {i}: rewards has {length} steps, so actions must have shape "
-                    f"({length}, *{act_shape}), got {actions.shape}."
+                    f"Length mismatch in episode {i}: rewards has {length} steps, so actions must have {length} "
+                    f"rows, got shape {actions.shape}."
+                )
+            if actions.shape[1:] != act_shape:
+                hint = " (for 1-D actions pass actions.reshape(-1, 1))" if actions.ndim == 1 else ""
+                raise DatasetError(
+                    f"Episode {i}'s actions have shape {actions.shape}: each step's action must have shape "
+                    f"{act_shape}{' (the action space)' if action_space is not None else ' (as in episode 0)'}{hint}."
                 )
             check_float32_range("observations", episode["observations"], f" of episode {i}")
             obs = flatten_observation(episode["observations"], observation_space)
@@ -443,7 +450,7 @@ class TrajectoryBuffer:
             rew_parts.append(rewards)
             lengths.append(length)
             terms.append(terminated)
-        return cls(
+        buffer = cls(
             np.concatenate(obs_parts),
             np.concatenate(act_parts),
             np.concatenate(rew_parts),
@@ -453,6 +460,9 @@ class TrajectoryBuffer:
             action_space=action_space,
             **kwargs,
         )
+        # (a space inferred from the arrays, as for flat arrays: it fits an env of as many flat features)
+        buffer._observation_space_inferred = inferred
+        return buffer
 
     # ------------------------------------------------------------------ sampling
     def seed(self, seed: int | None = None) -> None:

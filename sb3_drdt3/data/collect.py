@@ -42,7 +42,14 @@ from sb3_drdt3.data._minari import (
     split_flat_episodes,
     write_dataset,
 )
-from sb3_drdt3.data.checks import actions_outside, check_action_space, check_step_arrays, same_structure
+from sb3_drdt3.data.buffer import check_float32_range
+from sb3_drdt3.data.checks import (
+    actions_outside,
+    check_action_space,
+    check_flags,
+    check_step_arrays,
+    same_structure,
+)
 from sb3_drdt3.data.d4rl import D4RL_REQUIRED_KEYS
 from sb3_drdt3.data.errors import DatasetError
 from sb3_drdt3.data.spaces import flatten_space
@@ -395,8 +402,8 @@ def _from_d4rl_dict(data: Mapping[str, Any], where: str | None) -> dict[str, Any
         "next_observations": data.get("next_observations"),
         "actions": np.asarray(data["actions"]),
         "rewards": np.asarray(data["rewards"]),
-        "terminals": np.asarray(data["terminals"]).astype(bool),
-        "timeouts": np.asarray(data["timeouts"]).astype(bool),
+        "terminals": np.asarray(data["terminals"]),  # (checked as flags by replay_buffer_to_minari)
+        "timeouts": np.asarray(data["timeouts"]),
     }
 
 
@@ -546,6 +553,9 @@ def replay_buffer_to_minari(
         arrays["next_observations"] = next_obs
     check_step_arrays(arrays, "the replay buffer", "fill it before converting it.")
     _check_obs_shape(obs, observation_space)
+    if next_obs is not None:
+        _check_obs_shape(next_obs, observation_space)
+    terminals, timeouts, rewards = _checked_replay_steps(arrays)
     if actions.shape[1:] != action_space.shape:
         raise DatasetError(
             f"Replay actions have shape {actions.shape[1:]} per step but the env's action space {action_space} "
@@ -562,6 +572,16 @@ def replay_buffer_to_minari(
                 "Pass the environment the buffer was recorded on."
             )
         actions = _unscale_actions(actions, action_space, "The replay buffer")
+    outside = actions_outside(np.asarray(actions, dtype=np.float64).reshape(len(actions), -1),
+                              action_space.low.reshape(-1), action_space.high.reshape(-1))
+    if outside.any():
+        first = int(np.flatnonzero(outside.any(axis=1))[0])
+        raise DatasetError(
+            f"The replay data's action at step {first}, {np.asarray(actions[first]).tolist()}, lies outside the env's "
+            f"action bounds [{action_space.low}, {action_space.high}] ({int(outside.any(axis=1).sum())} steps do): "
+            "the dataset would store it as given. Pass actions_scaled=True for SB3's scaled [-1, 1] actions, or the "
+            "environment the buffer was recorded on."
+        )
     if next_obs is None:
         warnings.warn(
             "The replay data has no next observations: each episode's final observation is unknown and is "
@@ -603,6 +623,39 @@ def replay_buffer_to_minari(
         overwrite=overwrite,
         **minari_kwargs,
     )
+
+
+def _checked_replay_steps(arrays: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The replay data's termination and timeout flags as booleans and its rewards, after the loaders' own
+    checks of every per-step array (flags of booleans or 0/1, 1-D rewards and flags, finite numbers within
+    float32), so that no dataset is written that ``load_trajectories`` would refuse."""
+    flags = []
+    for name in ("terminals", "timeouts"):
+        values = np.asarray(arrays[name])
+        if values.ndim != 1:
+            raise DatasetError(f"The replay data's {name} have shape {values.shape}: they must be 1-D (n_steps,); "
+                               f"pass {name}.reshape(-1).")
+        flags.append(check_flags(f"The replay data's {name}", values))
+    rewards = np.asarray(arrays["rewards"])
+    if rewards.ndim != 1:
+        raise DatasetError(f"The replay data's rewards have shape {rewards.shape}: they must be 1-D (n_steps,); pass "
+                           "rewards.reshape(-1).")
+    for name, values in arrays.items():
+        if name in ("terminals", "timeouts"):
+            continue
+        for key, part in (values.items() if isinstance(values, Mapping) else [(None, values)]):
+            label = name if key is None else f"{name}[{key!r}]"
+            part = np.asarray(part)
+            if not (np.issubdtype(part.dtype, np.floating) or np.issubdtype(part.dtype, np.integer)):
+                raise DatasetError(f"The replay data's {label} must be numeric, got dtype {part.dtype}.")
+            bad = ~np.isfinite(part.reshape(len(part), -1)).all(axis=1)
+            if bad.any():
+                raise DatasetError(
+                    f"The replay data's {label} hold NaN/inf in {int(bad.sum())} step(s), the first at step "
+                    f"{int(np.flatnonzero(bad)[0])}: clean the buffer (drop or repair those steps) before converting it."
+                )
+            check_float32_range(f"The replay data's {label}", part)
+    return flags[0], flags[1], rewards
 
 
 def _check_obs_shape(obs: Any, space: spaces.Space) -> None:

@@ -247,6 +247,12 @@ def _read_minari_hdf5_file(
                     f"actions for {length} rewards. The dataset is corrupt: rebuild it."
                 )
             actions[start:stop] = action_node[()].reshape(length, -1)
+            if group["rewards"].shape != (length,):
+                raise DatasetError(
+                    f"Minari dataset {dataset.id!r}, episode {int(dataset.episode_indices[e])}: rewards have shape "
+                    f"{group['rewards'].shape}, expected ({length},) (one number per step): it was built from "
+                    "(n_steps, 1) rewards. Build it again from 1-D rewards (rewards.reshape(-1))."
+                )
             rewards[start:stop] = group["rewards"][()]
             terminations[e] = bool(group["terminations"][length - 1]) if length else False
             start = stop
