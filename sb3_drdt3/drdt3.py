@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import copy
 import inspect
 import io
 import os
@@ -89,7 +90,8 @@ def _cpu_flags() -> set[str] | None:
 def bf16_support(device: th.device) -> tuple[bool, str]:
     """Whether bf16 autocast runs fast on ``device``, and if not why (for the fallback warning)."""
     if device.type == "cuda":
-        return (th.cuda.is_bf16_supported(), "this GPU has no bf16 support")
+        # (emulated bf16, e.g. on pre-Ampere GPUs, is slower than fp32: not counted, as on CPU)
+        return (th.cuda.is_bf16_supported(including_emulation=False), "this GPU has no native bf16")
     if device.type == "cpu":
         mkldnn = getattr(th.ops, "mkldnn", None)
         check = getattr(mkldnn, "_is_mkldnn_bf16_supported", None)
@@ -262,6 +264,15 @@ class DRDT3(BaseAlgorithm):
             raise ValueError(f"window_sampling must be 'start' (Decision Transformer's) or 'end', got {window_sampling!r}.")
         if refiner_type is None and dt3_loss is None:
             raise ValueError("Without a refiner the DT3 loss is the only loss: set dt3_loss='l1' or 'l2'.")
+        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            yaml = " (in a YAML file write a plain integer, e.g. 256)" if isinstance(batch_size, str) else ""
+            raise ValueError(f"batch_size (windows per gradient step) must be an int >= 1, got {batch_size!r}{yaml}.")
+        if refiner_stop_gradient and refiner_type is not None and dt3_loss is not None and dt3_loss_coef == 0:
+            raise ValueError(
+                "refiner_stop_gradient=True leaves the DT3 loss as the sequence model's only training signal, "
+                "and dt3_loss_coef=0 weighs it 0 (the sequence model would never train): set dt3_loss_coef > 0, "
+                "or refiner_stop_gradient=False."
+            )
         if refiner_stop_gradient and dt3_loss is None:
             raise ValueError(
                 "refiner_stop_gradient=True leaves the DT3 loss as the sequence model's only training signal, "
@@ -646,9 +657,8 @@ class DRDT3(BaseAlgorithm):
             # first value is used and its last is not): the first step of a continued learn() must not
             # reuse the previous call's final value.
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
-            losses = self.train_step(buffer)
+            losses = self.train_step(buffer)  # (counts itself in _n_updates)
             self.num_timesteps += 1
-            self._n_updates += 1
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             callback.update_locals(locals())
             keep_going = callback.on_step()
@@ -668,7 +678,8 @@ class DRDT3(BaseAlgorithm):
     def train_step(self, buffer: TrajectoryBuffer) -> dict[str, th.Tensor | float]:
         """One gradient step on ``batch_size`` windows; returns the losses (detached tensors) for logging.
 
-        They are turned into floats only when logged, so the step never waits for the device.
+        They are turned into floats only when logged, so the step never waits for the device. The step counts in
+        ``_n_updates`` (the learning-rate warm-up's clock), called from ``learn`` or on its own.
         """
         batch = buffer.sample(self.batch_size, self.context_len, rng=self._rng,
                               align=self.window_sampling)
@@ -694,6 +705,7 @@ class DRDT3(BaseAlgorithm):
         losses["loss"].backward()
         grad_norm = th.nn.utils.clip_grad_norm_(policy.parameters(), self.max_grad_norm)
         policy.optimizer.step()
+        self._n_updates += 1
         forget_fast_actor(policy)  # (also for an optimizer without the policy's step hook: eager predict re-prepares)
         out: dict[str, th.Tensor | float] = {k: v.detach() for k, v in losses.items()}
         out.update(learning_rate=lr, grad_norm=grad_norm.detach())
@@ -823,7 +835,11 @@ class DRDT3(BaseAlgorithm):
         the data's statistics and target taken again."""
         flags = None  # the source's target-return flags: a zip saves them; weights alone (a dict) do not
         if isinstance(load_path_or_dict, dict):
-            params = load_path_or_dict
+            params = dict(load_path_or_dict)
+            if "policy.optimizer" in params:
+                # (torch's load_state_dict keeps the given state tensors: without a copy, two models given one
+                # get_parameters() dict would share, and both update, the same AdamW moments)
+                params["policy.optimizer"] = copy.deepcopy(params["policy.optimizer"])
         else:
             raw, data = read_model_zip(load_path_or_dict)
             params = load_from_zip_file(io.BytesIO(raw), device=device, load_data=False)[1]

@@ -654,6 +654,76 @@ def check_loss_composition(model) -> None:
         assert losses["loss"] == pytest.approx(expected, rel=1e-5, abs=1e-7)
 
 
+def test_the_diffusion_loss_trains_on_each_windows_newest_step(episodes):
+    """The refiner's loss is the denoising loss of the newest action (window position K-1, real in every
+    left-padded window) given its own condition: the same noise draws give exactly the loss of that position,
+    and not the loss of the oldest position (padding in short windows)."""
+    model = make_model(episodes, policy_kwargs=dict(dropout=0.0))
+    model.setup_dataset()
+    g = th.Generator().manual_seed(0)
+    with th.no_grad():  # (off adaLN-Zero's init, whose predicted noise is 0 whatever the input)
+        for p in model.policy.refiner.parameters():
+            p.add_(0.3 * th.randn(p.shape, generator=g))
+    batch = model._get_buffer().sample(32, 4, rng=np.random.default_rng(0))
+    assert not batch.mask[:, 0].all() and batch.mask[:, -1].all()  # (some windows are short)
+    tensors = model.policy.batch_to_tensors(batch)
+    actions = tensors[1]
+    with th.no_grad():
+        _, condition = model.policy.coarse_and_condition(*tensors)
+        th.manual_seed(5)
+        got = float(model.compute_losses(*tensors)["diffusion_loss"])
+        per_position = []
+        for k in (3, 0):
+            th.manual_seed(5)  # (the refiner draws its steps and noise first: the same draws as above)
+            per_position.append(float(model.policy.refiner.loss(actions[:, k], condition[:, k])))
+    assert got == pytest.approx(per_position[0], rel=1e-6)
+    assert abs(got - per_position[1]) > 1e-3
+
+
+def test_gradients_are_clipped_to_max_grad_norm_and_weight_decay_reaches_the_optimizer(episodes):
+    """After a step the gradients the optimizer used have the global norm max_grad_norm (computed here from the
+    parameters' .grad), the logged grad_norm being the norm before clipping; DRDT3(weight_decay=...) is the decay
+    of the Linear weights' group, the others none."""
+    for clip in (1e-3, 1e6):
+        model = make_model(episodes, max_grad_norm=clip, weight_decay=0.03)
+        model.setup_dataset()
+        out = model.train_step(model._get_buffer())
+        norm = float(th.linalg.vector_norm(th.stack([p.grad.norm() for p in model.policy.parameters()
+                                                      if p.grad is not None])))
+        assert float(out["grad_norm"]) > 1e-2
+        assert norm == pytest.approx(min(clip, float(out["grad_norm"])), rel=1e-4)
+    decays = sorted(group["weight_decay"] for group in model.policy.optimizer.param_groups)
+    assert decays == [0.0, 0.03]
+    linear_weights = {id(m.weight) for m in model.policy.modules() if isinstance(m, th.nn.Linear)}
+    decayed = next(g for g in model.policy.optimizer.param_groups if g["weight_decay"] == 0.03)["params"]
+    assert {id(p) for p in decayed} == linear_weights
+
+
+def test_train_step_on_its_own_advances_the_warm_up(episodes):
+    """Called directly (as benchmarks and tests do), every step counts in _n_updates, the warm-up's clock, as in
+    learn: the learning rate ramps (k + 1) / warmup_steps x lr, then stays at lr."""
+    model = make_model(episodes, warmup_steps=4, learning_rate=1e-3)
+    model.setup_dataset()
+    rates = [float(model.train_step(model._get_buffer())["learning_rate"]) for _ in range(6)]
+    np.testing.assert_allclose(rates, [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3], rtol=1e-9)
+    assert model._n_updates == 6
+    model.learn(2)
+    assert model._n_updates == 8
+
+
+def test_weights_copied_between_models_do_not_share_optimizer_state(episodes):
+    """b.set_parameters(a.get_parameters()): training b leaves a's AdamW moments as they were (torch's
+    load_state_dict keeps the tensors it is given)."""
+    a = make_model(episodes)
+    a.learn(3)
+    b = make_model(episodes)
+    b.set_parameters(a.get_parameters())
+    before = [t.clone() for state in a.policy.optimizer.state.values() for t in state.values() if th.is_tensor(t)]
+    b.learn(3)
+    after = [t for state in a.policy.optimizer.state.values() for t in state.values() if th.is_tensor(t)]
+    assert len(before) == len(after) > 0 and all(th.equal(x, y) for x, y in zip(before, after))
+
+
 def sampler_steps(model) -> int:
     """How many times one acting step runs the refiner's noise approximator (N for DRDT3, 0 without).
 
@@ -839,14 +909,22 @@ def test_bad_context_len_is_named(episodes, k):
                                          ("dt3_loss_coef", float("nan")), ("max_grad_norm", "1e0"),
                                          ("max_grad_norm", 0.0), ("warmup_steps", "1e1"), ("warmup_steps", 10.5),
                                          ("warmup_steps", -1), ("target_return", "3.6e3"),
-                                         ("target_return", float("inf"))])
+                                         ("target_return", float("inf")), ("batch_size", "64"), ("batch_size", 0)])
 def test_bad_scales_and_diffusion_steps_are_named(episodes, name, value):
     # (return_scale=0 used to train to NaN weights, n_diffusion_steps=0 to end in a ZeroDivisionError)
-    yaml_hint = "in a YAML file write 1.0e3" if isinstance(value, str) else ""
+    yaml_hint = "in a YAML file write" if isinstance(value, str) else ""
     with pytest.raises(ValueError, match=f"{name} .*must be .*{yaml_hint}"):
         make_model(episodes, **{name: value})
     if name == "n_diffusion_steps":
         make_model(episodes, cls=DT3, **{name: value})  # (no refiner: the number is unused, as before)
+
+
+def test_a_stop_gradient_with_a_zero_dt3_weight_is_refused(episodes):
+    """The sequence model would get no gradient at all (as with dt3_loss=None, refused too)."""
+    with pytest.raises(ValueError, match="dt3_loss_coef=0 weighs it 0"):
+        make_model(episodes, refiner_stop_gradient=True, dt3_loss_coef=0.0)
+    make_model(episodes, refiner_stop_gradient=True, dt3_loss_coef=0.1)
+    make_model(episodes, cls=DT3, refiner_stop_gradient=True, dt3_loss_coef=0.0)  # (no refiner: zeta unused)
 
 
 def test_edge_values_of_the_numeric_arguments_are_taken(episodes):

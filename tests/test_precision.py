@@ -59,10 +59,10 @@ def make(cls=DRDT3, precision="fp32", seed=0, batch_size=64, **kwargs):
                policy_kwargs=dict(embed_dim=32, n_heads=2, dropout=0.1), **kwargs)
 
 
-@needs_bf16
 @pytest.mark.parametrize("cls", [DRDT3, DT3, DT])
 def test_bf16_forward_is_close_to_fp32(cls):
-    """Same weights, same batch: bf16 coarse actions within 0.03 and losses within 5 % of fp32's."""
+    """Same weights, same batch: bf16 coarse actions within 0.03 and losses within 5 % of fp32's. (bf16 autocast
+    set by hand: it runs everywhere, emulated where the CPU has no bf16 kernels, with the same rounding.)"""
     model = make(cls)
     model.setup_dataset() if hasattr(model, "setup_dataset") else model._init_from_buffer(model._get_buffer())
     model.policy.set_training_mode(False)  # no dropout: the two passes see the same network
@@ -84,21 +84,35 @@ def test_bf16_forward_is_close_to_fp32(cls):
         assert abs(float(out["bf16"][1][name]) - float(value)) <= 0.05 * abs(float(value)) + 1e-3, name
 
 
-@needs_bf16
-def test_bf16_training_loss_stays_in_the_fp32_band():
+@pytest.mark.parametrize("cls", [DT3, pytest.param(DRDT3, marks=needs_bf16)])
+def test_bf16_training_loss_stays_in_the_fp32_band(cls, monkeypatch):
     """200 steps, 3 seeds each: bf16's final loss (mean of the last 50 steps) within 10 % of fp32's,
-    and both fall to less than half their first-50-step loss (so the band is not vacuous)."""
+    and both fall to less than half their first-50-step loss (so the band is not vacuous). Where the CPU has no
+    bf16 kernels DT3 is told it has (emulated bf16: slower, the same rounding), so the band is checked on every
+    machine; DRDT3 (3x the cost emulated) where bf16 is native."""
+    if not BF16:
+        monkeypatch.setattr(drdt3_module, "bf16_support", lambda device: (True, ""))
     finals = {}
     for precision in ("fp32", "bf16"):
         per_seed = []
         for seed in range(3):
-            model = make(DT3, precision, seed, batch_size=32)
+            model = make(cls, precision, seed, batch_size=32)
+            assert model.trains_in == precision
             model.learn(1)  # loads the dataset
             losses = [float(model.train_step(model._get_buffer())["loss"]) for _ in range(200)]
             assert np.mean(losses[-50:]) < 0.5 * np.mean(losses[:50])
             per_seed.append(np.mean(losses[-50:]))
         finals[precision] = float(np.mean(per_seed))
     assert abs(finals["bf16"] - finals["fp32"]) <= 0.10 * finals["fp32"], finals
+
+
+def test_emulated_bf16_on_a_gpu_counts_as_unsupported(monkeypatch):
+    """Pre-Ampere GPUs (V100, T4) emulate bf16, slower than fp32: like a CPU without bf16 kernels, the model
+    warns and trains in fp32 there (torch's own check counts emulation as support)."""
+    monkeypatch.setattr(th.cuda, "is_bf16_supported", lambda including_emulation=True: including_emulation)
+    assert drdt3_module.bf16_support(th.device("cuda")) == (False, "this GPU has no native bf16")
+    monkeypatch.setattr(th.cuda, "is_bf16_supported", lambda including_emulation=True: True)
+    assert drdt3_module.bf16_support(th.device("cuda"))[0]
 
 
 def test_unsupported_bf16_warns_and_trains_in_fp32(monkeypatch):
