@@ -192,8 +192,10 @@ def test_umaze_eval_maze_default_is_the_data_layout(minari_tmp: Path, tmp_path: 
         assert entry["env_kwargs"]["maze_map"] == DATA_MAP and entry["eval_env_kwargs"]["maze_map"] == EVAL_MAP
     # As documented: Minari's eval maze is the data's maze turned by 180 degrees.
     assert np.array_equal(np.rot90(np.array(DATA_MAP, dtype=object), 2), np.array(EVAL_MAP, dtype=object))
-    readme = (REPO / "README.md").read_text()
-    assert "eval_maze" in readme and "eval_spec" in readme
+    readme = " ".join((REPO / "README.md").read_text().split())  # (the README's claims, checked above)
+    assert "`eval_maze` picks the evaluation maze: `data` (the shipped default) is the maze the data was" in readme
+    assert "`eval_spec` is Minari's `eval_env_spec`, for umaze D4RL's mirrored \"eval\" maze (the data's layout " \
+           "turned by 180 degrees" in readme
 
     spec, eval_spec = antmaze_specs(eval_max_episode_steps=50)
     write("local/antmaze/umaze-v1", "AntMaze_UMaze-v4", [np.ones(700)], spec, eval_spec)
