@@ -116,19 +116,33 @@ class GradientStepProgressBar(ProgressBarCallback):
 
 
 
+#: The hint for a number given as a string: PyYAML (YAML 1.1) reads a float only with a dot and, with an
+#: exponent, its sign: ``1e-4`` and ``1.0e3`` are strings, ``1.0e-4``, ``1.0e+3`` and ``1000.0`` numbers.
+YAML_NUMBER_HINT = " (in a YAML file write 1.0e+3 or 1000.0: YAML reads 1e3, 1e-4 and 1.0e3 as strings)"
+
+
 def _check_number(name: str, value: Any, what: str, *, low: float | None = 0.0, strict: bool = True,
-                  integer: bool = False) -> None:
-    """Refuse a constructor argument that is not a finite number (an int with ``integer``) above ``low`` (or at
-    it, unless ``strict``; ``None``: any). Strings are refused, not parsed: YAML 1.1 reads ``1e-4`` as text."""
-    kinds = (int, np.integer) if integer else (int, float, np.integer, np.floating)
-    bad = isinstance(value, bool) or not isinstance(value, kinds) or not np.isfinite(value)
-    if not bad and low is not None:
-        bad = value <= low if strict else value < low
+                  integer: bool = False, allow_inf: bool = False) -> Any:
+    """``value`` when it is a finite number (an integral one with ``integer``, returned as an int) above ``low``
+    (or at it, unless ``strict``; ``None``: any); ``allow_inf``: +inf too. Strings are refused, not parsed
+    (YAML 1.1 reads ``1e-4`` as text); a 0-d array counts as its number."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    bad = isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))
+    if not bad:
+        bad = not (np.isfinite(value) or (allow_inf and value == np.inf))
+        if integer and not bad:
+            bad = float(value) != int(value)  # (an integral float, e.g. rl-zoo's -params warmup_steps:1e4, counts)
+        if not bad and low is not None:
+            bad = value <= low if strict else value < low
     if bad:
         bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
-        yaml = " (in a YAML file write 1.0e3, not 1e3, which YAML reads as a string)" if isinstance(value, str) else ""
-        kind = "an int" if integer else "a finite number"
+        yaml = ""
+        if isinstance(value, str):
+            yaml = " (in a YAML file write a plain integer, e.g. 10000)" if integer else YAML_NUMBER_HINT
+        kind = "an integer" if integer else "a finite number" + (" or inf" if allow_inf else "")
         raise ValueError(f"{name} must be {kind}{bound}, got {value!r}{yaml} ({what}).")
+    return int(value) if integer else value
 
 
 class DRDT3(BaseAlgorithm):
@@ -242,8 +256,9 @@ class DRDT3(BaseAlgorithm):
         _check_number("rtg_scale_factor", rtg_scale_factor, "eta: the target return is eta x the best dataset return")
         _check_number("dt3_loss_coef", dt3_loss_coef, "zeta, the weight of the DT3 loss", strict=False)
         _check_number("weight_decay", weight_decay, "AdamW's weight decay", strict=False)
-        _check_number("max_grad_norm", max_grad_norm, "the gradient-norm clip")
-        _check_number("warmup_steps", warmup_steps, "gradient steps of learning-rate warm-up", strict=False, integer=True)
+        _check_number("max_grad_norm", max_grad_norm, "the gradient-norm clip; inf: no clipping", allow_inf=True)
+        warmup_steps = _check_number("warmup_steps", warmup_steps, "gradient steps of learning-rate warm-up",
+                                     strict=False, integer=True)
         if target_return is not None:
             _check_number("target_return", target_return, "the return-to-go episodes start from; None: the paper's "
                           "rule", low=None)
@@ -831,8 +846,9 @@ class DRDT3(BaseAlgorithm):
         yet (before the first ``learn`` or ``setup_dataset``) still has a guessed timestep table; it is
         first rebuilt at the incoming weights' size, so weights move into a fresh model built with the same
         arguments. So are untrained weights (no observation statistics: a model's initial weights, taken
-        before its data resized the table) restored after ``learn``: the model is as it was before training,
-        the data's statistics and target taken again."""
+        before its data resized the table) restored after ``learn``: the model takes them at their table size,
+        and the data's statistics and target again (the warm-up's step count ``_n_updates`` is not reset,
+        as in SB3)."""
         flags = None  # the source's target-return flags: a zip saves them; weights alone (a dict) do not
         if isinstance(load_path_or_dict, dict):
             params = dict(load_path_or_dict)

@@ -9,7 +9,12 @@ import numpy as np
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.type_aliases import GymEnv
-from stable_baselines3.common.vec_env import VecEnv, VecMonitor, is_vecenv_wrapped
+from stable_baselines3.common.vec_env import (
+    VecEnv,
+    VecMonitor,
+    VecNormalize,
+    is_vecenv_wrapped,
+)
 
 from sb3_drdt3.data.d4rl import D4RL_REF_SCORES, d4rl_normalized_score
 from sb3_drdt3.wrappers import inner_reward_feedback
@@ -117,16 +122,31 @@ def evaluate(
     return results[0] if target_returns is None else results
 
 
+def _records_the_envs_own_returns(venv: VecEnv) -> bool:
+    """Whether SB3's ``evaluate_policy`` reports ``venv``'s own episode returns: it reads a ``Monitor``'s or a
+    ``VecMonitor``'s records when the chain has one (SB3's test), which are the env's own rewards for a
+    ``Monitor`` (inside the vectorised env) and for a ``VecMonitor`` with no ``VecNormalize`` below it."""
+    if venv.env_is_wrapped(Monitor)[0]:
+        return True
+    if not is_vecenv_wrapped(venv, VecMonitor):
+        return False
+    layer = venv
+    while not isinstance(layer, VecMonitor):  # (the outermost VecMonitor writes the "episode" record SB3 reads)
+        layer = layer.venv
+    return not is_vecenv_wrapped(layer.venv, VecNormalize)  # (a VecNormalize below it scaled what it recorded)
+
+
 def _evaluate_raw(model, venv: VecEnv, n_episodes: int, deterministic: bool) -> tuple[np.ndarray, np.ndarray]:
     """SB3's ``evaluate_policy`` episode returns and lengths, the returns always the env's own rewards.
 
-    With a ``Monitor`` / ``VecMonitor`` in the chain SB3 reports its episode records. Without one it sums the
-    rewards ``venv.step`` returns, which a ``VecNormalize(norm_reward=True)`` has scaled: the returns are then
-    summed here from the rewards the policy's reward feedback attaches (the innermost ``VecNormalize``'s
-    original rewards, see :class:`~sb3_drdt3.wrappers.VecRewardFeedback`), per env over the same episodes.
+    With a ``Monitor`` in the chain (or a ``VecMonitor`` below every ``VecNormalize``) SB3 reports its episode
+    records, the env's own returns. Otherwise it sums the rewards ``venv.step`` returns (or a ``VecMonitor``
+    above a ``VecNormalize`` records them), which a ``VecNormalize(norm_reward=True)`` has scaled: the returns
+    are then summed here from the rewards the policy's reward feedback attaches (the innermost
+    ``VecNormalize``'s original rewards, see :class:`~sb3_drdt3.wrappers.VecRewardFeedback`), per env over the
+    episodes SB3 counts.
     """
-    monitored = is_vecenv_wrapped(venv, VecMonitor) or venv.env_is_wrapped(Monitor)[0]  # (SB3's own test)
-    feedback = None if monitored else inner_reward_feedback(venv)
+    feedback = None if _records_the_envs_own_returns(venv) else inner_reward_feedback(venv)
     raw: list[float] = []
     running = np.zeros(venv.num_envs)
 

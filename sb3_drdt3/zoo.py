@@ -112,8 +112,9 @@ __all__ = [
 OFFLINE_ALGOS: dict[str, type[DRDT3]] = {"drdt3": DRDT3, "dt3": DT3, "dt": DT}
 
 #: Optuna search space of ``-optimize``. A list is a categorical choice; a mapping
-#: ``{low, high, log}`` a range (of integers for ``batch_size``, ``context_len``, ``embed_dim`` and
-#: ``n_diffusion_steps``, whose bounds and choices must be whole numbers; of floats otherwise). A YAML entry's ``search_space`` overrides single parameters
+#: ``{low, high, log}`` a range (of integers for ``batch_size``, ``context_len`` and ``n_diffusion_steps``,
+#: whose bounds and choices must be whole numbers; of floats otherwise; ``embed_dim`` takes choices only, each
+#: a multiple of ``n_heads``). A YAML entry's ``search_space`` overrides single parameters
 #: (``null`` removes one from the search: the YAML value is used). Every value must be a number; a string
 #: that spells one (PyYAML reads ``1e-4`` as the string '1e-4') is read as that number.
 DEFAULT_SEARCH_SPACE: dict[str, Any] = {
@@ -131,6 +132,8 @@ _REFINER_PARAMS = ("dt3_loss_coef", "n_diffusion_steps")
 _POLICY_PARAMS = ("embed_dim",)
 # Integer parameters: their ranges are sampled with suggest_int, their bounds and choices must be integers.
 _INT_PARAMS = ("batch_size", "context_len", "embed_dim", "n_diffusion_steps")
+# ... and those taken as choices only (embed_dim must be a multiple of n_heads, which a range cannot know).
+_CHOICE_PARAMS = {"embed_dim": "each a multiple of the attention's n_heads, e.g. [64, 128, 256]"}
 
 
 def register_envs() -> None:
@@ -167,6 +170,9 @@ def _integer(name: str, value: float | int) -> int:
 
 def _check_distribution(name: str, dist: Any) -> dict[str, Any] | list[Any]:
     """``dist`` checked and with numeric values: a non-empty list of choices or a ``{low, high, log}`` range."""
+    if isinstance(dist, Mapping) and name in _CHOICE_PARAMS:
+        raise ValueError(f"search_space[{name!r}] = {dict(dist)!r}: {name} takes a list of choices only "
+                         f"({_CHOICE_PARAMS[name]}).")
     if isinstance(dist, Mapping):
         extra = set(dist) - {"low", "high", "log"}
         if "low" not in dist or "high" not in dist or extra:

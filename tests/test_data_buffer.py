@@ -101,9 +101,13 @@ def test_episode_lists_are_read_as_flat_arrays_are(data, buffer):
         load_trajectories([tuple(episodes[0].values()), episodes[1]])
     with pytest.raises(DatasetError, match=r"Episode 0 lacks the key\(s\) \['observations'\]"):
         load_trajectories([{k: v for k, v in episodes[0].items() if k != "observations"}, episodes[1]])
+    one_action = dict(episodes[0], actions=episodes[0]["actions"][:, :1])  # (act_dim 1)
     one_d = dict(episodes[1], actions=episodes[1]["actions"][:, 0])
     with pytest.raises(DatasetError, match=r"Episode 1's actions have shape .*as in episode 0.*reshape\(-1, 1\)"):
-        load_trajectories([episodes[0], one_d])
+        load_trajectories([one_action, one_d])
+    wider = dict(episodes[1], actions=np.concatenate([episodes[1]["actions"]] * 2, axis=1))
+    with pytest.raises(DatasetError, match=r"Episode 1's actions have shape \(\d+, 4\).*\(2,\) \(as in episode 0\)\.$"):
+        load_trajectories([episodes[0], wider])  # (no 1-D reshape hint for 2-D actions)
 
 
 @pytest.mark.parametrize("context_len", [1, 6, 20])

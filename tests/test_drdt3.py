@@ -933,6 +933,11 @@ def test_edge_values_of_the_numeric_arguments_are_taken(episodes):
                        max_grad_norm=np.float32(1.0))
     model.learn(2)
     assert model.target_return == -5.0
+    # torch's "no clipping", an integral float warm-up (rl-zoo's -params warmup_steps:1e4), a 0-d array target
+    model = make_model(episodes, max_grad_norm=float("inf"), warmup_steps=10.0, target_return=np.array(-5.0))
+    assert model.warmup_steps == 10 and type(model.warmup_steps) is int
+    model.learn(2)
+    assert model.target_return == -5.0
 
 
 def test_bad_input_errors(episodes):
@@ -1042,19 +1047,28 @@ def test_evaluate_reports_the_envs_own_returns_under_vec_normalize(episodes):
     model = make_model(episodes)
     model.learn(5)
 
-    def chain(monitor: bool) -> VecNormalize:
-        venv = VecNormalize(DummyVecEnv([lambda: Monitor(ToyTargetEnv()) if monitor else ToyTargetEnv()] * 2),
-                            norm_obs=False, norm_reward=True, gamma=0.9)
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    def chain(layout: str):
+        """Envs of 7 and 10 steps (ending at different times), rewards normalised, monitored in some layout."""
+        makers = [lambda n=n: Monitor(ToyTargetEnv(n)) if layout == "monitor" else ToyTargetEnv(n) for n in (7, 10)]
+        inner = DummyVecEnv(makers)
+        inner = VecMonitor(inner) if layout == "vecmonitor inside" else inner
+        venv = VecNormalize(inner, norm_obs=False, norm_reward=True, gamma=0.9)
+        venv = VecMonitor(venv) if layout == "vecmonitor outside" else venv
         venv.seed(3)
         return venv
 
-    own = evaluate(model, chain(True), n_episodes=4)
-    bare = evaluate(model, chain(False), n_episodes=4)
-    np.testing.assert_allclose(bare.returns, own.returns, rtol=1e-6)
-    np.testing.assert_array_equal(bare.lengths, own.lengths)
-    scaled, _ = evaluate_policy(model, model.wrap_env(chain(False)), n_eval_episodes=4, return_episode_rewards=True,
-                                warn=False)
-    assert np.abs(np.asarray(scaled) - own.returns).max() > 0.5  # (what SB3 alone reports there)
+    own = evaluate(model, chain("monitor"), n_episodes=5)
+    assert sorted(set(own.lengths)) == [7, 10]
+    for layout in ("bare", "vecmonitor inside", "vecmonitor outside"):
+        result = evaluate(model, chain(layout), n_episodes=5)
+        np.testing.assert_allclose(result.returns, own.returns, rtol=1e-6, err_msg=layout)
+        np.testing.assert_array_equal(result.lengths, own.lengths)
+    for layout in ("bare", "vecmonitor outside"):  # (what SB3 alone reports there: the scaled rewards' sums)
+        scaled, _ = evaluate_policy(model, model.wrap_env(chain(layout)), n_eval_episodes=5,
+                                    return_episode_rewards=True, warn=False)
+        assert np.abs(np.asarray(scaled) - own.returns).max() > 0.5, layout
     hopper = gym.make("Hopper-v5")
     for env in (hopper, "Hopper-v5"):
         assert reference_scores(make_model(episodes), env) == (*D4RL_REF_SCORES["hopper"], "D4RL constants for hopper")

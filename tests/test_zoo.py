@@ -315,16 +315,18 @@ def test_search_space_entries_are_checked_and_yaml_numbers_read(pendulum_dataset
     params = zoo.sample_drdt3_params(optuna.create_study().ask(), 1, 1, {}, search_space=space)
     assert params["dt3_loss_coef"] in (0.1, 0.2) and 1e-5 <= params["learning_rate"] <= 1e-3
     assert zoo._search_space({"batch_size": ["64", 128]}, True)["batch_size"] == [64, 128]
-    # integer parameters: ranges sampled as integers (every trial builds a valid model), choices whole numbers
+    # integer parameters: ranges sampled as integers, choices whole numbers; every trial's values build a model
     ints = {"context_len": {"low": 2, "high": 6}, "n_diffusion_steps": {"low": 2, "high": 9, "log": True},
-            "embed_dim": {"low": "1.6e1", "high": 32}, "batch_size": ["1e2"]}
+            "embed_dim": ["1.6e1", 32], "batch_size": ["1e2"]}
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     for _ in range(5):
         params = zoo.sample_drdt3_params(study.ask(), 1, 1, {}, search_space=ints)
         assert type(params["context_len"]) is int and 2 <= params["context_len"] <= 6
         assert type(params["n_diffusion_steps"]) is int and 2 <= params["n_diffusion_steps"] <= 9
-        assert type(params["policy_kwargs"]["embed_dim"]) is int and 16 <= params["policy_kwargs"]["embed_dim"] <= 32
+        assert params["policy_kwargs"]["embed_dim"] in (16, 32) and type(params["policy_kwargs"]["embed_dim"]) is int
         assert params["batch_size"] == 100 and type(params["batch_size"]) is int
+        params["policy_kwargs"]["n_heads"] = 4
+        DRDT3("MlpSeqPolicy", "Pendulum-v1", **params)  # (the constructor refuses floats and bad widths)
     # what Optuna itself takes: a one-point range, log as 0/1
     one_point = {"learning_rate": {"low": 1e-4, "high": 1e-4, "log": 1}}
     assert zoo._search_space(one_point, True)["learning_rate"] == {"low": 1e-4, "high": 1e-4, "log": True}
@@ -341,6 +343,7 @@ def test_search_space_entries_are_checked_and_yaml_numbers_read(pendulum_dataset
         ({"n_diffusion_steps": [2.5, 3]}, "2.5 is not an integer"),
         ({"context_len": {"low": 2.5, "high": 6}}, "2.5 is not an integer"),
         ({"batch_size": ["1e-1"]}, "0.1 is not an integer"),
+        ({"embed_dim": {"low": 16, "high": 64}}, "takes a list of choices only .*multiple of the attention's n_heads"),
     ]:
         with pytest.raises(ValueError, match=match):
             zoo._search_space(bad, with_refiner=True)

@@ -398,7 +398,7 @@ class TrajectoryBuffer:
                     f"rows, got shape {actions.shape}."
                 )
             if actions.shape[1:] != act_shape:
-                hint = " (for 1-D actions pass actions.reshape(-1, 1))" if actions.ndim == 1 else ""
+                hint = " (for 1-D actions pass actions.reshape(-1, 1))" if actions.ndim == 1 and act_shape == (1,) else ""
                 raise DatasetError(
                     f"Episode {i}'s actions have shape {actions.shape}: each step's action must have shape "
                     f"{act_shape}{' (the action space)' if action_space is not None else ' (as in episode 0)'}{hint}."

@@ -579,8 +579,10 @@ def replay_buffer_to_minari(
         raise DatasetError(
             f"The replay data's action at step {first}, {np.asarray(actions[first]).tolist()}, lies outside the env's "
             f"action bounds [{action_space.low}, {action_space.high}] ({int(outside.any(axis=1).sum())} steps do): "
-            "the dataset would store it as given. Pass actions_scaled=True for SB3's scaled [-1, 1] actions, or the "
-            "environment the buffer was recorded on."
+            "the dataset would store it as given. "
+            + ("If they are SB3's scaled [-1, 1] actions, pass actions_scaled=True; else pass the environment the "
+               "buffer was recorded on." if np.all(np.abs(np.asarray(actions, dtype=np.float64)) <= 1.0)
+               else "Pass the environment the buffer was recorded on, or clip or rescale the actions first.")
         )
     if next_obs is None:
         warnings.warn(

@@ -251,7 +251,8 @@ def _read_minari_hdf5_file(
                 raise DatasetError(
                     f"Minari dataset {dataset.id!r}, episode {int(dataset.episode_indices[e])}: rewards have shape "
                     f"{group['rewards'].shape}, expected ({length},) (one number per step): it was built from "
-                    "(n_steps, 1) rewards. Build it again from 1-D rewards (rewards.reshape(-1))."
+                    f"rewards of shape {group['rewards'].shape[1:]} per step. Build it again from 1-D rewards "
+                    "(rewards.reshape(-1) where each step has one)."
                 )
             rewards[start:stop] = group["rewards"][()]
             terminations[e] = bool(group["terminations"][length - 1]) if length else False
