@@ -115,7 +115,6 @@ class GradientStepProgressBar(ProgressBarCallback):
         return True
 
 
-
 #: The hint for a number given as a string: PyYAML (YAML 1.1) reads a float only with a dot and, with an
 #: exponent, its sign: ``1e-4`` and ``1.0e3`` are strings, ``1.0e-4``, ``1.0e+3`` and ``1000.0`` numbers.
 YAML_NUMBER_HINT = " (in a YAML file write 1.0e+3 or 1000.0: YAML reads 1e3, 1e-4 and 1.0e3 as strings)"
@@ -279,9 +278,8 @@ class DRDT3(BaseAlgorithm):
             raise ValueError(f"window_sampling must be 'start' (Decision Transformer's) or 'end', got {window_sampling!r}.")
         if refiner_type is None and dt3_loss is None:
             raise ValueError("Without a refiner the DT3 loss is the only loss: set dt3_loss='l1' or 'l2'.")
-        if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            yaml = " (in a YAML file write a plain integer, e.g. 256)" if isinstance(batch_size, str) else ""
-            raise ValueError(f"batch_size (windows per gradient step) must be an int >= 1, got {batch_size!r}{yaml}.")
+        batch_size = _check_number("batch_size", batch_size, "windows per gradient step", low=1, strict=False,
+                                   integer=True)
         if refiner_stop_gradient and refiner_type is not None and dt3_loss is not None and dt3_loss_coef == 0:
             raise ValueError(
                 "refiner_stop_gradient=True leaves the DT3 loss as the sequence model's only training signal, "
