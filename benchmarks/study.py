@@ -112,6 +112,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # the same ingredient given to DT (whose loss covers every window position, not only the newest): is the gain
     # DRDT3's, or the windows'?
     "dt_end": ("DT", {"window_sampling": "end"}, {}),
+    # the two best measured DRDT3 settings on medium-replay together (end-aligned windows +8.4 over DT at 4 seeds,
+    # the refiner that sees the state +5.7 at 3): do their gains add?
+    "drdt3_end_state": ("DRDT3", {"window_sampling": "end"}, {"refiner_condition": "coarse_state"}),
     **{f"dt3_h{h}": ("DT3", {}, {"n_heads": h}) for h in (1, 2, 4, 8)},
     "dt3_h4_fp32": ("DT3", {"precision": "fp32"}, {"n_heads": 4}),
 }
@@ -129,6 +132,7 @@ LABELS = {
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
     "drdt3_end": "DRDT3, end-aligned windows",
     "dt_end": "DT, end-aligned windows",
+    "drdt3_end_state": "DRDT3, end-aligned windows, refiner sees the state",
 }
 
 _HM, _HMR, _HME = "hopper-medium", "hopper-medium-replay", "hopper-medium-expert"
@@ -198,6 +202,8 @@ GRIDS: dict[str, dict] = {
         ("drdt3_end", _HMR, 3),
         # and DT with the same windows (the fair control: one ingredient given to both sides)
         *[("dt_end", _HMR, s) for s in (0, 1, 2)],
+        # session 18: the two best medium-replay settings combined, seed 0 first (an exploratory run)
+        *[("drdt3_end_state", _HMR, s) for s in (0, 1, 2)],
     ]),
     # session 17: the end-aligned windows on hopper-medium, against DT on the same build of the data. The seeded
     # hopper-medium rollouts come out different on the AMD CPUs (normalised mean 47.5 against the Intel build's
