@@ -197,7 +197,7 @@ class FastActor:
         model = refiner.model
         embed = model.cond_embed
         first, second = embed.mlp[0], embed.mlp[2]
-        freq = embed.step_embed.freqs.shape[0] * 2
+        freq = embed.step_embed.dim  # (an odd dim has a zero column after its sin/cos pairs)
         steps = embed.step_embed(refiner.steps).to(first.weight.dtype)  # (N, freq)
         # c = Linear2(SiLU(Linear1([step, cond]))): the step's share of Linear1 is a constant (N, 1, H)
         self.cond_step = th.addmm(first.bias, steps, first.weight[:, :freq].t()).detach()[:, None]

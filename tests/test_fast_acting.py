@@ -32,6 +32,7 @@ CONFIGS = {
     "block MLP, 2 layers": {"block_mlp": True, "n_layers": 2},
     "plain MLP, 2 refiner blocks": {"refiner_kwargs": {"mlp": "plain", "n_blocks": 2}},
     "no clipping": {"refiner_kwargs": {"clip_denoised": False}},
+    "odd freq_dim": {"refiner_kwargs": {"freq_dim": 15}},  # (the step embedding's zero column)
 }
 
 
