@@ -17,6 +17,7 @@ import copy
 import inspect
 import io
 import os
+import random
 import time
 import warnings
 from collections.abc import Iterable, Iterator
@@ -57,6 +58,8 @@ from sb3_drdt3.wrappers import VecRewardFeedback
 SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
 
 _UNSET: Any = object()  # (an argument not given)
+# The policy's arguments the algorithm owns (its constructor takes them and passes them on): not policy_kwargs
+_ALGORITHM_LEVEL_POLICY_ARGS = ("context_len", "refiner_type", "n_diffusion_steps", "return_scale")
 # Policy arguments whose default value a model records when it is built (`_policy_defaults`, saved): the head count
 # became 4 by default after models had been saved with 1.
 RECORDED_POLICY_DEFAULTS = ("n_heads",)
@@ -73,6 +76,20 @@ def _names_parameter(cls: type, name: str) -> bool:
 
 # True while SB3's `load` moves a zip's weights in: the zip's own target-return flags are in force then.
 _LOADING: contextvars.ContextVar[bool] = contextvars.ContextVar("sb3_drdt3_loading", default=False)
+
+
+@contextlib.contextmanager
+def _global_generators_kept() -> Iterator[None]:
+    """Restore the global generators of torch (CPU and CUDA), numpy and ``random`` on exit: what runs inside may
+    seed them (the policy's rebuild for the dataset's timestep table seeds them with the model's seed, as SB3's
+    set-up does at construction) without rewinding the caller's draws."""
+    np_state, py_state = np.random.get_state(), random.getstate()
+    with th.random.fork_rng(devices=range(th.cuda.device_count()) if th.cuda.is_initialized() else []):
+        try:
+            yield
+        finally:
+            np.random.set_state(np_state)
+            random.setstate(py_state)
 
 
 def _cpu_flags() -> set[str] | None:
@@ -293,6 +310,13 @@ class DRDT3(BaseAlgorithm):
                 "'l2', or refiner_stop_gradient=False."
             )
 
+        clash = sorted(set(policy_kwargs or {}) & set(_ALGORITHM_LEVEL_POLICY_ARGS))
+        if clash:
+            raise ValueError(
+                f"policy_kwargs sets {', '.join(clash)}, which is an argument of {type(self).__name__} itself (the "
+                "algorithm passes it to the policy and saves it with the model): give it as "
+                + ", ".join(f"{type(self).__name__}(..., {name}=...)" for name in clash) + " and drop it from policy_kwargs."
+            )
         self.dataset = dataset
         self.seed = seed
         # Whether the timestep-embedding size was chosen by the user (else it follows the dataset).
@@ -339,7 +363,9 @@ class DRDT3(BaseAlgorithm):
         self.warmup_steps = warmup_steps
         self.weight_decay = weight_decay
         self.max_grad_norm = max_grad_norm
-        self._rng = np.random.default_rng(seed)
+        # Without a seed, drawn from numpy's global generator (not the OS), so that a global seed
+        # (`set_random_seed(s)` before building the model) makes training reproducible, as with SB3's algorithms.
+        self._rng = np.random.default_rng(seed if seed is not None else np.random.randint(2**63 - 1, dtype=np.int64))
         # The dataset's reference scores (for normalised scores), kept when the dataset is not.
         self.ref_min_score: float | None = None
         self.ref_max_score: float | None = None
@@ -458,7 +484,8 @@ class DRDT3(BaseAlgorithm):
         compiled = getattr(self.policy, "_compiled_call_impl", None) is not None
         compile_kwargs = getattr(self.policy, "_compile_kwargs", {})
         self.policy_kwargs["max_timestep"] = int(max_timestep)
-        self._setup_model()
+        with _global_generators_kept():  # (the rebuild seeds them with the model's seed, as the model's set-up did)
+            self._setup_model()
         if target is not None:
             self.policy.set_target_return(target)
         if compiled and not self.compile:
@@ -803,7 +830,8 @@ class DRDT3(BaseAlgorithm):
         for key, value in losses.items():
             self.logger.record(f"train/{key}", float(value))
         elapsed = max(time.time() - start, 1e-9)
-        self.logger.record("train/n_updates", self._n_updates)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")  # (as SB3's algorithms)
+        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
         self.logger.record("time/gradient_steps_per_s", (self.num_timesteps - steps_at_start) / elapsed)
         self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
         if self.ep_info_buffer:
@@ -977,10 +1005,14 @@ class DRDT3(BaseAlgorithm):
             file whose origin you trust, e.g. one saved with a schedule *function*.
         :param kwargs: attributes to set on the loaded model (``dataset=...``, ``target_return=...``;
             ``target_return=None`` applies the paper's rule to the dataset at once, so it needs one).
+            Without ``seed=...`` further training continues the saved run's random stream exactly (a resumed
+            run equals an uninterrupted one); ``seed=s`` restarts it from ``s`` (and seeds the global
+            generators, as SB3's ``load`` does), so two loads with different seeds train differently.
         :raises ModelFileError: a truncated, corrupt or non-model file (a ``ValueError``; names the file).
         :raises UnsafeModelError: the file asks for a type outside the allow-list (names the type).
         """
         source, custom_objects, missing = prepare_load(path, custom_objects, trusted=trusted)
+        seed = kwargs.get("seed")
         kwargs = {**missing, **kwargs}  # (what an older zip lacks: the values it was trained with)
         if isinstance(kwargs.get("policy_kwargs"), dict):
             kwargs["policy_kwargs"] = cls._completed_policy_kwargs(kwargs["policy_kwargs"], source.getvalue(),
@@ -1000,6 +1032,8 @@ class DRDT3(BaseAlgorithm):
             )
         finally:
             _LOADING.reset(token)
+        if seed is not None:
+            model._rng = np.random.default_rng(seed)
         if target is not _UNSET:
             model.target_return = target
             if target is None:  # the paper's rule, applied now (else the saved target would act until learn)

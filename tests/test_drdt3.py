@@ -513,6 +513,84 @@ def test_seeded_runs_are_reproducible(episodes):
     assert not th.allclose(flat_params(a), flat_params(c))
 
 
+def test_a_global_seed_makes_an_unseeded_model_reproducible(episodes):
+    """SB3's habit: ``set_random_seed(s)`` (the global generators) before building a model with ``seed=None``
+    fixes its training, as it does for SAC; the window sampling and noise seeds must not come from the OS."""
+    from stable_baselines3.common.utils import set_random_seed
+
+    def trained(global_seed: int) -> th.Tensor:
+        set_random_seed(global_seed)
+        model = make_model(episodes, seed=None, policy_kwargs=dict(dropout=0.1))
+        model.learn(10)
+        return flat_params(model)
+
+    th.testing.assert_close(trained(5), trained(5), rtol=0, atol=0)
+    assert not th.equal(trained(5), trained(6))
+
+
+def test_learn_does_not_rewind_the_callers_global_generators(episodes):
+    """The first learn() rebuilds the policy for the dataset's timestep table, seeding torch, numpy and
+    ``random`` with the model's seed inside; the caller's draws after learn() go on from where they were."""
+    import random
+
+    model = make_model(episodes, seed=0)
+    random.seed(123), np.random.seed(123), th.manual_seed(123)
+    expected = (random.random(), np.random.rand(), th.rand(1).item())
+    random.seed(123), np.random.seed(123), th.manual_seed(123)
+    model.learn(2)
+    assert (random.random(), np.random.rand(), th.rand(1).item()) == expected
+
+
+def test_load_with_a_seed_restarts_the_training_stream(episodes, tmp_path):
+    """``load(path)`` resumes the saved random stream exactly; ``load(path, seed=s)`` (rl-zoo's
+    ``--trained-agent ... --seed s``) trains as seed ``s`` says: two seeds, two runs; one seed, one run."""
+    make_model(episodes, policy_kwargs=dict(dropout=0.1)).learn(5)
+    model = make_model(episodes, policy_kwargs=dict(dropout=0.1))
+    model.learn(5)
+    model.save(tmp_path / "m")
+
+    def continued(**kwargs) -> th.Tensor:
+        loaded = DRDT3.load(tmp_path / "m", env=ToyTargetEnv(), dataset=episodes, **kwargs)
+        loaded.learn(5, reset_num_timesteps=False)
+        return flat_params(loaded)
+
+    model.learn(5, reset_num_timesteps=False)
+    th.testing.assert_close(continued(), flat_params(model), rtol=0, atol=0)
+    th.testing.assert_close(continued(seed=1), continued(seed=1), rtol=0, atol=0)
+    assert not th.equal(continued(seed=1), continued(seed=2))
+
+
+@pytest.mark.parametrize("name", ["refiner_type", "context_len", "n_diffusion_steps", "return_scale"])
+def test_algorithm_arguments_in_policy_kwargs_are_refused(episodes, name):
+    """The algorithm passes these to the policy itself: in policy_kwargs too they would clash (a bare
+    'multiple values' TypeError); the error names the argument to use."""
+    value = {"refiner_type": None, "context_len": 3, "n_diffusion_steps": 2, "return_scale": 5.0}[name]
+    with pytest.raises(ValueError, match=rf"policy_kwargs sets {name}.*DRDT3\(\.\.\., {name}=\.\.\.\)"):
+        make_model(episodes, policy_kwargs={name: value})
+
+
+def test_logger_keys_as_sb3_writes_them(episodes):
+    """``train/n_updates`` and ``time/time_elapsed`` as SB3's off-policy algorithms record them (kept out of
+    TensorBoard), beside the gradient-step rate."""
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    class Capture(KVWriter):
+        def __init__(self) -> None:
+            self.rows: list[tuple[dict, dict]] = []
+
+        def write(self, key_values, key_excluded, step=0) -> None:
+            self.rows.append((dict(key_values), dict(key_excluded)))
+
+    capture = Capture()
+    model = make_model(episodes)
+    model.set_logger(Logger(folder=None, output_formats=[capture]))
+    model.learn(4, log_interval=2)
+    values, excluded = capture.rows[-1]
+    assert values["train/n_updates"] == 4 and "tensorboard" in excluded["train/n_updates"]
+    assert isinstance(values["time/time_elapsed"], int) and "tensorboard" in excluded["time/time_elapsed"]
+    assert values["time/gradient_steps_per_s"] > 0
+
+
 def test_deterministic_predict_is_reproducible_and_stochastic_is_not(episodes):
     model = make_model(episodes)
     model.learn(30)
