@@ -10,7 +10,8 @@ the fp32 eager step of the same model and batch. It also reports:
 - the compile time of each compiled configuration and after how many steps compiling pays off;
 - the FLOP-bound estimate: the step's FLOPs (``torch.utils.flop_counter``) at the matmul rate this
   machine reaches on a large (4608 x 128) @ (128 x 512) product in fp32 and in bf16, measured here;
-- a per-op table (``torch.profiler``, self CPU time) of the fp32 and bf16 eager DRDT3 step.
+- a per-op table (``torch.profiler``, self CPU time) of the fp32 and bf16 eager DRDT3 step and the compiled one
+  (bf16; fp32 on a CPU without bf16 kernels, where only fp32 is timed).
 
 Writes ``results/train_speed.json`` and ``.md``. Usage::
 
@@ -115,12 +116,17 @@ def main() -> None:
     import torch as th
 
     from sb3_drdt3.data import load_trajectories
+    from sb3_drdt3.drdt3 import bf16_support
 
     th.set_num_threads(1)
     buffer = load_trajectories(DATASET, seed=0)
-    eager = [("fp32", False), ("bf16", False)]
-    compiled = [] if args.no_compile else [("fp32", True), ("bf16", True)]
+    # (a CPU without bf16 kernels trains precision="bf16" in fp32: timing it again would only relabel fp32)
+    bf16, why_not = bf16_support(th.device("cpu"))
+    precisions = ("fp32", "bf16") if bf16 else ("fp32",)
+    eager = [(p, False) for p in precisions]
+    compiled = [] if args.no_compile else [(p, True) for p in precisions]
     result = {"dataset": DATASET, "torch": th.__version__, "python": platform.python_version(),
+              "bf16_supported": bf16, **({} if bf16 else {"bf16_missing": why_not}),
               "loadavg_start": os.getloadavg(), "iters": args.iters, "rounds": args.rounds,
               "matmul_gflops": {"fp32": matmul_rate(th.float32) / 1e9, "bf16": matmul_rate(th.bfloat16) / 1e9},
               "cells": {}}
@@ -156,13 +162,13 @@ def main() -> None:
         for bs in args.batch_sizes:
             flops = step_flops(models[f"{name}@{bs}/fp32/eager"], buffer)
             result["cells"][f"{name}@{bs}/fp32/eager"]["flops_per_step"] = flops
-            for precision in ("fp32", "bf16"):
+            for precision in precisions:
                 result["cells"][f"{name}@{bs}/{precision}/eager"]["flop_bound_ms"] = (
                     1000 * flops / (result["matmul_gflops"][precision] * 1e9))
     bs0 = args.batch_sizes[0]
     if "DRDT3" in args.models:
         result["op_tables"] = {f"{p} {m}": op_table(models[f"DRDT3@{bs0}/{p}/{m}"], buffer)
-                               for p, m in (("fp32", "eager"), ("bf16", "eager"), ("bf16", "compiled"))
+                               for p, m in (("fp32", "eager"), ("bf16", "eager"), ("bf16" if bf16 else "fp32", "compiled"))
                                if f"DRDT3@{bs0}/{p}/{m}" in models}
     result["loadavg_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -179,7 +185,9 @@ def to_markdown(r: dict) -> str:
         f"of {r['rounds']} rounds of the median CPU time per step over {r['iters']} steps (sample + forward + backward "
         f"+ clip + AdamW); all configurations alternate within each round. Load average at start "
         f"{r['loadavg_start'][0]:.1f}, at end {r['loadavg_end'][0]:.1f}. Matmul rate measured here: fp32 "
-        f"{mm['fp32']:.0f} GFLOP/s, bf16 {mm['bf16']:.0f} GFLOP/s ({mm['bf16'] / mm['fp32']:.1f}x).", "",
+        f"{mm['fp32']:.0f} GFLOP/s, bf16 {mm['bf16']:.0f} GFLOP/s ({mm['bf16'] / mm['fp32']:.1f}x)."
+        + ("" if r.get("bf16_supported", True) else f" No bf16 kernels here ({r['bf16_missing']}): fp32 only "
+           "(precision='bf16' would train in fp32)."), "",
         "| model | batch | precision | mode | CPU ms / step | vs fp32 eager | FLOP-bound ms | first 2 steps (s) | compile pays off after |",
         "|---|---|---|---|---|---|---|---|---|",
     ]

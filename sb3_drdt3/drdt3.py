@@ -182,7 +182,8 @@ class DRDT3(BaseAlgorithm):
     :param dt3_loss_coef: zeta, the weight of the DT3 (coarse action) loss.
     :param dt3_loss: ``"l1"`` (the paper), ``"l2"`` or ``None`` (diffusion loss only).
     :param dt3_loss_reduction: how the DT3 loss reduces the action dimensions: ``"sum"`` (the paper's
-        ``||a - a~||_1 / (K a_max)``: summed over dimensions, averaged over the real steps; actions are
+        ``||a - a~||_1 / (K a_max)``: summed over dimensions, averaged over the batch's real steps, as DT's
+        masked loss is, which is the paper's per-window ``1 / K`` when no window is padded; actions are
         scaled so that ``a_max = 1``) or ``"mean"`` (averaged over dimensions too, as DT's MSE; before
         0.2 this was DRDT3's only reduction). The diffusion loss is the mean over action dimensions of
         the squared noise error (as DDPM and Diffusion-QL code compute it), so against it ``"sum"`` weighs
@@ -194,7 +195,7 @@ class DRDT3(BaseAlgorithm):
     :param window_sampling: which end of each training window is drawn uniformly over the dataset's
         steps (:meth:`TrajectoryBuffer.sample`): ``"start"`` (Decision Transformer's sampling; the
         diffusion loss, which trains on the newest step only, then never sees an episode's first
-        ``K - 1`` steps and sees its last one ``K`` times as often) or ``"end"`` (every step equally
+        ``K - 1`` steps and sees its last one ``K`` times as often, in episodes of ``K`` steps or more) or ``"end"`` (every step equally
         often the newest, short windows at episode starts as when acting; not in the paper, measured on
         medium-replay in ``benchmarks/README.md``).
     :param precision: ``"fp32"`` or ``"bf16"``: run the training forward in bfloat16 autocast (AMX or

@@ -479,7 +479,8 @@ class TrajectoryBuffer:
         ``[t, min(t + K, L))``. Every step is equally often a window's first step, so a loss over all
         real positions weighs the steps alike, but the newest step (what DRDT3's diffusion loss trains
         on, as the paper's refiner sees only the last coarse action) is never one of an episode's first
-        ``K - 1`` steps and is its last step ``K`` times as often as any other.
+        ``K - 1`` steps and is its last step ``K`` times as often as any other (in an episode of
+        ``L >= K`` steps; in a shorter one every window ends at its last step, the only newest step).
 
         ``align="end"``: the newest step is uniform over all ``N`` step indices; a window ending at step
         ``t`` covers steps ``[max(t - K + 1, 0), t]`` of its episode, so short windows lie at episode
