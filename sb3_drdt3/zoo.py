@@ -716,6 +716,47 @@ def train(argv: Sequence[str] | None = None) -> None:
         rl_zoo3.train.train()
 
 
+# Packages whose wrapper classes a run folder's config.yml may name and `enjoy` imports to find them (importing these
+# runs no code a file could choose); a wrapper of another module must be imported by the user beforehand
+_WRAPPER_PACKAGES = ("gymnasium.wrappers", "stable_baselines3.common", "sb3_contrib.common", "rl_zoo3.wrappers",
+                     "sb3_drdt3.wrappers")
+
+
+def _check_wrappers(hyperparams: dict[str, Any], where: str) -> None:
+    """Refuse a config's ``env_wrapper`` / ``vec_env_wrapper`` that names anything but a wrapper class.
+
+    rl-zoo imports each named module and calls the name with the config's keyword arguments, so a config
+    from elsewhere could otherwise run any function (``pydoc.pipepager`` runs a shell command). Allowed: a
+    ``gym.Wrapper`` subclass (``env_wrapper``) or a ``VecEnvWrapper`` subclass (``vec_env_wrapper``) of a
+    package in ``_WRAPPER_PACKAGES`` or of a module already imported.
+    """
+    import importlib
+
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    for key, base in (("env_wrapper", gym.Wrapper), ("vec_env_wrapper", VecEnvWrapper)):
+        spec = hyperparams.get(key)
+        if spec is None:
+            continue
+        for entry in spec if isinstance(spec, list) else [spec]:
+            name = next(iter(entry)) if isinstance(entry, dict) and len(entry) == 1 else entry
+            module, _, attr = name.rpartition(".") if isinstance(name, str) else ("", "", "")
+            obj = None
+            if module and (module in sys.modules or any(module == p or module.startswith(p + ".")
+                                                       for p in _WRAPPER_PACKAGES)):
+                try:
+                    obj = getattr(importlib.import_module(module), attr, None)
+                except ImportError:
+                    obj = None
+            if not (isinstance(obj, type) and issubclass(obj, base)):
+                raise ValueError(
+                    f"{where} sets {key}: {entry!r}, which is not a {base.__name__} class this package will "
+                    f"import for a run folder (rl-zoo would call it, and a config from elsewhere could name any "
+                    f"function). Allowed: {base.__name__} subclasses in {', '.join(_WRAPPER_PACKAGES)}, or in a "
+                    "module you import before calling sb3_drdt3.zoo.enjoy; else remove the key from the file."
+                )
+
+
 def _offline_test_env(
     create_test_env: Callable[..., VecEnv], cli_env_kwargs: dict[str, Any] | None
 ) -> Callable[..., VecEnv]:
@@ -730,6 +771,7 @@ def _offline_test_env(
                 f"{kwargs.get('stats_path')!r} asks for VecNormalize statistics (a pickle), which DRDT3 runs "
                 "never write: the run folder was not made by `python -m sb3_drdt3.train`. Check where it came from."
             )
+        _check_wrappers(hyperparams, f"{str(Path(kwargs.get('stats_path') or '.') / 'config.yml')!r}")
         yaml_eval_env_kwargs = hyperparams.pop("eval_env_kwargs", None)
         hyperparams.pop("search_space", None)
         args_path = Path(kwargs.get("stats_path") or "") / "args.yml"

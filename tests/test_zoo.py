@@ -34,7 +34,7 @@ import torch as th
 import yaml
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.vec_env import VecEnvWrapper
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper
 
 from sb3_drdt3 import DRDT3, DT, DT3, VecRewardFeedback, zoo
 from sb3_drdt3.data import DatasetError, collect_dataset, load_trajectories
@@ -613,3 +613,30 @@ def test_optimize_two_workers_postgres(pendulum_dataset: str, tmp_path: Path, po
         check_study(optuna.load_study(storage=postgres_url, study_name=study_name), 4)
     finally:
         optuna.delete_study(storage=postgres_url, study_name=study_name)
+
+
+# ---------------------------------------------------------------------- enjoy: a run folder's wrappers
+def test_enjoy_refuses_a_config_wrapper_that_is_not_a_wrapper_class(tmp_path: Path) -> None:
+    """rl-zoo's create_test_env imports what config.yml names as env_wrapper and calls it with the file's
+    kwargs: ``pydoc.pipepager`` there would run a shell command. Only wrapper classes pass, and a module
+    outside the wrapper packages is not even imported."""
+    marker = tmp_path / "ran"
+    called = []
+    create = zoo._offline_test_env(lambda env_id, **kwargs: called.append(kwargs) or DummyVecEnv([lambda: gym.make(env_id)]), None)
+    evil = [
+        {"env_wrapper": [{"pydoc.pipepager": {"cmd": f"echo x > {marker}"}}]},
+        {"env_wrapper": "os.system"},
+        {"env_wrapper": "antigravity.Anything"},  # (importing it would open a browser)
+        {"vec_env_wrapper": "gymnasium.wrappers.TimeLimit"},  # a gym.Wrapper is not a VecEnvWrapper
+        {"env_wrapper": "sb3_drdt3.wrappers.VecRewardFeedback"},  # and the other way round
+    ]
+    for hyperparams in evil:
+        with pytest.raises(ValueError, match="not a (Wrapper|VecEnvWrapper) class"):
+            create("Pendulum-v1", hyperparams=dict(hyperparams), stats_path=str(tmp_path))
+    assert not called and not marker.exists() and "antigravity" not in sys.modules
+    # what DRDT3's own runs write, and rl-zoo's usual wrappers, pass on to rl-zoo
+    create("Pendulum-v1", hyperparams={"vec_env_wrapper": "sb3_drdt3.wrappers.VecRewardFeedback",
+                                       "env_wrapper": [{"gymnasium.wrappers.TimeLimit": {"max_episode_steps": 5}},
+                                                       "gymnasium.wrappers.ClipAction"]},
+           stats_path=str(tmp_path))
+    assert len(called) == 1
