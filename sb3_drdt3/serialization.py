@@ -184,6 +184,12 @@ def _allowed_class(module: str, name: str) -> type | None:
     return None
 
 
+def _is_dtype(obj: Any) -> bool:
+    import numpy as np
+
+    return isinstance(obj, np.dtype)
+
+
 def _may_build(obj: Any) -> bool:
     """Whether the pickle BUILD opcode may set the state of ``obj``: an instance (never a class) of
     one of the data containers DRDT3's files hold (numpy checks the state its ``__setstate__`` gets)."""
@@ -242,7 +248,38 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
                 "its code does not expect. If you trust the file's origin, load it with "
                 f"`{self.trusted_call}`; or {self._replace_hint()}."
             )
+        if len(self.stack) >= 2:
+            self._check_build_state(self.stack[-2], self.stack[-1])
+        flags = getattr(self.stack[-2], "flags", None) if len(self.stack) >= 2 and _is_dtype(self.stack[-2]) else None
         pickle._Unpickler.load_build(self)
+        if flags is not None and self.stack[-1].flags != flags:
+            # (a dtype's flags say how numpy treats its arrays' bytes: cleared object flags would make the file's
+            # bytes object pointers)
+            raise UnsafeModelError(
+                f"Refusing to load {self.what}: it changes a numpy dtype's flags ({flags} -> {self.stack[-1].flags}), "
+                "which no pickled dtype does; the file is crafted to make numpy read raw bytes as objects."
+            )
+
+    def _check_build_state(self, obj: Any, state: Any) -> None:
+        """Refuse the states no DRDT3 file holds and that subvert an allowed type: an object dtype (its
+        arrays' elements are objects, never in DRDT3's files), and dunder attributes (``__class__`` in a
+        slot state re-classes the object)."""
+        if _is_dtype(obj) and obj.hasobject:
+            raise UnsafeModelError(
+                f"Refusing to load {self.what}: it holds a numpy object dtype (arrays of Python objects), which "
+                "DRDT3's files never hold. If you trust the file's origin, load it with "
+                f"`{self.trusted_call}`; or {self._replace_hint()}."
+            )
+        parts = state if isinstance(state, tuple) and len(state) == 2 else (state,)
+        names = [name for part in parts if isinstance(part, dict) for name in part
+                 if isinstance(name, str) and name.startswith("__") and name.endswith("__")]
+        if names:
+            cls = type(obj)
+            raise UnsafeModelError(
+                f"Refusing to load {self.what}: it sets {names} on a `{cls.__module__}.{cls.__qualname__}` "
+                "object (pickle BUILD), which would change what the object is; DRDT3's files never do. If you "
+                f"trust the file's origin, load it with `{self.trusted_call}`; or {self._replace_hint()}."
+            )
 
     dispatch[pickle.BUILD[0]] = load_build
 

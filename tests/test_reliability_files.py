@@ -198,6 +198,71 @@ def test_a_crafted_pickle_building_state_outside_the_data_containers_is_refused(
     assert loaded["schedule"](0.5) == 1e-3 and loaded["meta"]._metadata == {"": {"version": 1}}
 
 
+class _ForgedDtype:
+    """``np.dtype`` built from allowed globals, its BUILD state setting ``flags`` of the pickler's choice."""
+
+    def __init__(self, code: str, flags: int) -> None:
+        self.code, self.flags = code, flags
+
+    def __reduce__(self):
+        return np.dtype, (self.code, False, True), (3, "|", None, None, None, -1, -1, self.flags)
+
+
+class _ForgedArray:
+    """An array of ``dtype`` whose data are the file's raw bytes (numpy's own ``_reconstruct`` + BUILD)."""
+
+    def __init__(self, raw: bytes, dtype: _ForgedDtype) -> None:
+        self.raw, self.dtype = raw, dtype
+
+    def __reduce__(self):
+        from numpy._core.multiarray import _reconstruct
+
+        return _reconstruct, (np.ndarray, (0,), b"b"), (1, (len(self.raw) // 8,), self.dtype, False, self.raw)
+
+
+class _ClassSwap:
+    """A schedule (a BUILD-allowed container) whose slot state sets ``__class__``."""
+
+    def __reduce__(self):
+        from stable_baselines3.common.utils import ConstantSchedule
+
+        from sb3_drdt3.policies import MlpSeqPolicy
+
+        return ConstantSchedule, (1e-3,), (None, {"__class__": MlpSeqPolicy})
+
+
+def test_crafted_dtypes_and_dunder_states_are_refused(model, tmp_path):
+    """numpy's dtype BUILD can clear an object dtype's flags so that the file's bytes become object
+    pointers (here the address of ``None``: with any other it would crash, with a real function's it
+    would call it), or set object flags on a plain dtype; a slot state's ``__class__`` re-classes an
+    allowed object. All three are refused, in a model zip's entry and through ``safe_loads`` alike."""
+    import struct
+
+    from sb3_drdt3.serialization import safe_loads
+
+    pointer = struct.pack("<Q", id(None))
+    payloads = {
+        "object dtype, flags cleared": (pickle.dumps(_ForgedArray(pointer, _ForgedDtype("O8", 63 & ~2)), protocol=4),
+                                        "object dtype"),
+        "float dtype, object flags": (pickle.dumps(_ForgedArray(pointer, _ForgedDtype("f8", 63)), protocol=4),
+                                      "changes a numpy dtype's flags"),
+        "__class__ in a slot state": (pickle.dumps(_ClassSwap(), protocol=4), r"\['__class__'\]"),
+    }
+    model.save(tmp_path / "good.zip")
+    for payload, message in payloads.values():
+        with pytest.raises(UnsafeModelError, match=message):
+            safe_loads(payload)
+        rewrite_data(tmp_path / "good.zip", tmp_path / "odd.zip", "observation_space", payload)
+        with pytest.raises(UnsafeModelError, match=rf"entry 'observation_space'.*{message}"):
+            DRDT3.load(tmp_path / "odd.zip")
+    # plain dtypes and arrays still load
+    for dtype in ("float32", "float64", "int64", "bool", "uint8"):
+        array = np.arange(4).astype(dtype)
+        loaded = safe_loads(pickle.dumps(array, protocol=4))
+        assert loaded.dtype == array.dtype and loaded.dtype.flags == array.dtype.flags
+        np.testing.assert_array_equal(loaded, array)
+
+
 def test_schedule_functions_need_the_opt_in(tmp_path):
     model = tiny_model(learning_rate=lambda progress: 1e-3 * progress)
     model.save(tmp_path / "m")
