@@ -17,7 +17,9 @@ import copy
 import inspect
 import io
 import os
+import pickle
 import random
+import re
 import time
 import warnings
 from collections.abc import Iterable, Iterator
@@ -52,7 +54,7 @@ from sb3_drdt3.data import (
 from sb3_drdt3.data.checks import check_actions_within
 from sb3_drdt3.fast_acting import forget_fast_actor
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
-from sb3_drdt3.serialization import atomic_target, prepare_load, read_model_zip
+from sb3_drdt3.serialization import UnsafeModelError, atomic_target, prepare_load, read_model_zip
 from sb3_drdt3.wrappers import VecRewardFeedback
 
 SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
@@ -1031,6 +1033,15 @@ class DRDT3(BaseAlgorithm):
                 force_reset=force_reset,
                 **kwargs,
             )
+        except pickle.UnpicklingError as error:  # (SB3 reads the .pth members with torch.load(weights_only=True))
+            where = repr(str(path)) if isinstance(path, (str, os.PathLike)) else "the file object"
+            asked = re.search(r"GLOBAL ([\w.]+)", str(error))
+            raise UnsafeModelError(
+                f"Refusing to load {where}: one of its weights members (policy.pth, policy.optimizer.pth, "
+                "pytorch_variables.pth) holds pickled objects beyond tensors"
+                + (f" (it asks for `{asked.group(1)}`)" if asked else "")
+                + ", which DRDT3's files never do. Load an intact copy, or one saved by model.save."
+            ) from error
         finally:
             _LOADING.reset(token)
         if seed is not None:

@@ -39,6 +39,7 @@ import json
 import os
 import pathlib
 import pickle
+import stat
 import sys
 import uuid
 import warnings
@@ -63,7 +64,10 @@ __all__ = [
 ]
 
 #: Zip members every DRDT3 model file has (SB3's layout).
-REQUIRED_MEMBERS: tuple[str, ...] = ("data", "policy.pth")
+REQUIRED_MEMBERS: tuple[str, ...] = ("data", "policy.pth", "policy.optimizer.pth")
+#: ``data`` entries every DRDT3 model file has (SB3 saves them for every algorithm; ``load`` needs them).
+REQUIRED_ENTRIES: tuple[str, ...] = ("policy_class", "observation_space", "action_space", "policy_kwargs",
+                                     "context_len")
 
 # Exact globals the unpickler may return: (module, qualified name). Importing these modules is safe.
 _ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset(
@@ -445,6 +449,8 @@ def atomic_target(path: str | os.PathLike, suffix: str = "zip") -> Iterator[path
     target = pathlib.Path(path)
     if target.suffix == "" and suffix:
         target = target.with_name(f"{target.name}.{suffix}")
+    if target.is_symlink():  # (SB3's save writes through a link, e.g. best.zip -> run_7.zip: so replace its target)
+        target = target.resolve()
     if target.is_dir():  # SB3's rule for a destination that is a folder
         warnings.warn(f"Path '{target}' is a folder. Will save instead to {target}_2", stacklevel=3)
         target = target.with_name(f"{target.name}_2")
@@ -453,6 +459,8 @@ def atomic_target(path: str | os.PathLike, suffix: str = "zip") -> Iterator[path
     tmp = target.with_name(f".{target.name}.{os.getpid()}-{uuid.uuid4().hex[:12]}.tmp")
     try:
         yield tmp
+        with contextlib.suppress(OSError):  # (a file re-saved keeps its permissions, as SB3's in-place write does)
+            os.chmod(tmp, stat.S_IMODE(target.stat().st_mode))
         _fsync_path(tmp)
         os.replace(tmp, target)
     except BaseException:
@@ -499,6 +507,13 @@ def _corrupt(name: str, problem: str) -> ModelFileError:
     )
 
 
+def _lacks(name: str, missing: list[str], names: list[str]) -> ModelFileError:
+    return ModelFileError(
+        f"Model file {name} lacks {missing} (members: {names}): it is not a model saved by "
+        "DRDT3.save (or it is damaged). Load a file written by model.save."
+    )
+
+
 def _read_data(raw: bytes, name: str) -> dict[str, Any]:
     """Check the zip and return its ``data`` member parsed as JSON (serialized entries still encoded)."""
     try:
@@ -508,22 +523,37 @@ def _read_data(raw: bytes, name: str) -> dict[str, Any]:
             if bad is not None:
                 raise _corrupt(name, f"member {bad!r} fails its CRC check")
             missing = [member for member in REQUIRED_MEMBERS if member not in names]
-            if missing:
-                raise ModelFileError(
-                    f"Model file {name} lacks {missing} (members: {names}): it is not a model saved by "
-                    "DRDT3.save (or it is damaged). Load a file written by model.save."
-                )
+            if "data" not in names:
+                raise _lacks(name, missing, names)
             text = archive.read("data").decode("utf-8")
     except ModelFileError:
         raise
-    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, UnicodeDecodeError, ValueError) as error:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, UnicodeDecodeError, ValueError,
+            RuntimeError, NotImplementedError) as error:  # (the last two: an encrypted or exotically compressed zip)
         raise _corrupt(name, f"{type(error).__name__}: {error}") from error
     try:
         data = json.loads(text)
-    except json.JSONDecodeError as error:
-        raise _corrupt(name, f"its 'data' member is not valid JSON ({error})") from error
+    except (json.JSONDecodeError, RecursionError) as error:
+        raise _corrupt(name, f"its 'data' member is not valid JSON ({type(error).__name__}: {error})") from error
     if not isinstance(data, dict):
         raise _corrupt(name, "its 'data' member is not a JSON object")
+    policy_class = data.get("policy_class")
+    module = policy_class.get("__module__") if isinstance(policy_class, dict) else None
+    if isinstance(module, str) and module.split(".")[0] in ("stable_baselines3", "sb3_contrib"):
+        init = policy_class.get("__init__")
+        policy = init.split()[1].rsplit(".", 1)[0] if isinstance(init, str) and init.startswith("<function ") else "?"
+        raise ModelFileError(
+            f"Model file {name} is a model of another algorithm (its policy is {module}.{policy}, not a "
+            "sb3_drdt3 SeqPolicy): load it with the class that saved it (e.g. PPO.load or SAC.load)."
+        )
+    if missing:  # (the members; after the check above, which names a foreign model's algorithm instead)
+        raise _lacks(name, missing, names)
+    missing = [entry for entry in REQUIRED_ENTRIES if entry not in data]
+    if missing:
+        raise ModelFileError(
+            f"Model file {name} lacks the entries {missing} of its 'data' member: it is not a model saved by "
+            "DRDT3.save (or it is damaged). Load a file written by model.save."
+        )
     return data
 
 

@@ -14,6 +14,7 @@ import pathlib
 import pickle
 import re
 import signal
+import stat
 import time
 import zipfile
 from collections import OrderedDict
@@ -300,7 +301,7 @@ def test_truncated_or_corrupt_model_files_name_the_file(model, tmp_path):
     # A valid zip that is not a model (SB3 says "No data found").
     with zipfile.ZipFile(tmp_path / "other.zip", "w") as archive:
         archive.writestr("readme.txt", "hello")
-    with pytest.raises(ModelFileError, match=r"other.zip.*lacks \['data', 'policy.pth'\]"):
+    with pytest.raises(ModelFileError, match=r"other.zip.*lacks \['data', 'policy.pth', 'policy.optimizer.pth'\]"):
         DRDT3.load(tmp_path / "other.zip")
     with pytest.raises(FileNotFoundError, match="nope.zip"):
         DRDT3.load(tmp_path / "nope")
@@ -309,7 +310,88 @@ def test_truncated_or_corrupt_model_files_name_the_file(model, tmp_path):
         np.testing.assert_array_equal(actions(DRDT3.load(file)), actions(model))
 
 
+def _members(path: Path) -> dict[str, bytes]:
+    with zipfile.ZipFile(path) as archive:
+        return {name: archive.read(name) for name in archive.namelist()}
+
+
+def _write_members(path: Path, members: dict[str, bytes]) -> Path:
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, content in members.items():
+            archive.writestr(name, content)
+    return path
+
+
+def test_files_of_other_kinds_get_an_error_naming_the_file_and_the_fix(model, tmp_path):
+    """Another SB3 algorithm's zip, a zip missing a member or an entry, an encrypted or oddly compressed
+    member, a pathologically nested 'data' and code in a weights member: each a ModelFileError (or, for
+    code, an UnsafeModelError) naming the file, never a bare KeyError / RuntimeError / RecursionError."""
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", "Pendulum-v1", buffer_size=10, policy_kwargs=dict(net_arch=[4]), device="cpu").save(tmp_path / "sac")
+    for trusted in (False, True):
+        with pytest.raises(ModelFileError, match=r"sac.zip.*another algorithm.*SACPolicy.*SAC.load"):
+            DRDT3.load(tmp_path / "sac.zip", trusted=trusted)
+    model.save(tmp_path / "m.zip")
+    good = _members(tmp_path / "m.zip")
+    no_optimizer = _write_members(tmp_path / "no_opt.zip", {k: v for k, v in good.items() if k != "policy.optimizer.pth"})
+    with pytest.raises(ModelFileError, match=r"no_opt.zip.*lacks \['policy.optimizer.pth'\]"):
+        DRDT3.load(no_optimizer)
+    for entry in ("policy_kwargs", "context_len"):
+        data = json.loads(good["data"])
+        del data[entry]
+        path = _write_members(tmp_path / f"no_{entry}.zip", {**good, "data": json.dumps(data).encode()})
+        with pytest.raises(ModelFileError, match=rf"no_{entry}.zip.*lacks the entries \['{entry}'\]"):
+            DRDT3.load(path)
+    deep = _write_members(tmp_path / "deep.zip", {**good, "data": b"[" * 100_000 + b"]" * 100_000})
+    with pytest.raises(ModelFileError, match=r"deep.zip.*RecursionError"):
+        DRDT3.load(deep)
+    raw = (tmp_path / "m.zip").read_bytes()
+    with zipfile.ZipFile(tmp_path / "m.zip") as archive:
+        offset = archive.getinfo("data").header_offset
+    for name, patch in (("encrypted.zip", lambda b: b.__setitem__(offset + 6, b[offset + 6] | 1)),
+                        ("method99.zip", lambda b: b.__setitem__(slice(offset + 8, offset + 10), (99).to_bytes(2, "little")))):
+        content = bytearray(raw)
+        patch(content)
+        i = raw.find(b"PK\x01\x02")  # the same flag / method in data's central directory entry
+        while i != -1:
+            if raw[i + 46 : i + 46 + int.from_bytes(raw[i + 28 : i + 30], "little")] == b"data":
+                if name == "encrypted.zip":
+                    content[i + 8] |= 1
+                else:
+                    content[i + 10 : i + 12] = (99).to_bytes(2, "little")
+            i = raw.find(b"PK\x01\x02", i + 4)
+        (tmp_path / name).write_bytes(bytes(content))
+        with pytest.raises(ModelFileError, match=rf"{name}.*truncated or corrupt"):
+            DRDT3.load(tmp_path / name)
+    marker = tmp_path / "ran"
+    buffer = io.BytesIO()
+    th.save({"x": _Exec(f"open({str(marker)!r}, 'w').write('pth')")}, buffer)
+    for member in ("policy.pth", "policy.optimizer.pth", "pytorch_variables.pth"):
+        path = _write_members(tmp_path / "code.zip", {**good, member: buffer.getvalue()})
+        with pytest.raises(UnsafeModelError, match=r"code.zip.*weights members.*beyond tensors"):
+            DRDT3.load(path)
+    assert not marker.exists()
+
+
 # ---------------------------------------------------------------------------- atomic saving
+def test_a_save_through_a_link_or_onto_a_private_file_behaves_as_sb3s(model, tmp_path):
+    """SB3's save writes through a symlink and into the existing file (its mode kept): the atomic save
+    replaces the link's target, not the link, and gives the new file the old one's permissions."""
+    model.save(tmp_path / "run_7.zip")
+    other = DRDT3.load(tmp_path / "run_7.zip")
+    with th.no_grad():
+        for parameter in other.policy.parameters():
+            parameter.add_(0.5)
+    assert not np.array_equal(actions(other), actions(model))
+    (tmp_path / "best.zip").symlink_to(tmp_path / "run_7.zip")
+    os.chmod(tmp_path / "run_7.zip", 0o600)
+    other.save(tmp_path / "best.zip")
+    assert (tmp_path / "best.zip").is_symlink()
+    assert stat.S_IMODE((tmp_path / "run_7.zip").stat().st_mode) == 0o600
+    np.testing.assert_array_equal(actions(DRDT3.load(tmp_path / "run_7.zip")), actions(other))
+
+
 def test_a_save_that_fails_midway_keeps_the_previous_file(model, tmp_path, monkeypatch):
     model.save(tmp_path / "m")
     before = (tmp_path / "m.zip").read_bytes()
