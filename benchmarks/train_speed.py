@@ -167,9 +167,9 @@ def main() -> None:
                     1000 * flops / (result["matmul_gflops"][precision] * 1e9))
     bs0 = args.batch_sizes[0]
     if "DRDT3" in args.models:
-        result["op_tables"] = {f"{p} {m}": op_table(models[f"DRDT3@{bs0}/{p}/{m}"], buffer)
-                               for p, m in (("fp32", "eager"), ("bf16", "eager"), ("bf16" if bf16 else "fp32", "compiled"))
-                               if f"DRDT3@{bs0}/{p}/{m}" in models}
+        profiled = (("fp32", "eager"), ("bf16", "eager"), ("bf16" if bf16 else "fp32", "compiled"))
+    result["op_tables"] = {f"{p} {m}": op_table(models[f"DRDT3@{bs0}/{p}/{m}"], buffer)
+                               for p, m in profiled if f"DRDT3@{bs0}/{p}/{m}" in models}
     result["loadavg_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))

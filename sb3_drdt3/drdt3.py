@@ -54,7 +54,13 @@ from sb3_drdt3.data import (
 from sb3_drdt3.data.checks import check_actions_within
 from sb3_drdt3.fast_acting import forget_fast_actor
 from sb3_drdt3.policies import MlpSeqPolicy, MultiInputSeqPolicy, SeqPolicy
-from sb3_drdt3.serialization import UnsafeModelError, atomic_target, prepare_load, read_model_zip
+from sb3_drdt3.serialization import (
+    ModelFileError,
+    UnsafeModelError,
+    atomic_target,
+    prepare_load,
+    read_model_zip,
+)
 from sb3_drdt3.wrappers import VecRewardFeedback
 
 SelfDRDT3 = TypeVar("SelfDRDT3", bound="DRDT3")
@@ -82,9 +88,10 @@ _LOADING: contextvars.ContextVar[bool] = contextvars.ContextVar("sb3_drdt3_loadi
 
 @contextlib.contextmanager
 def _global_generators_kept() -> Iterator[None]:
-    """Restore the global generators of torch (CPU and CUDA), numpy and ``random`` on exit: what runs inside may
-    seed them (the policy's rebuild for the dataset's timestep table seeds them with the model's seed, as SB3's
-    set-up does at construction) without rewinding the caller's draws."""
+    """Restore the global generators of torch (CPU, and CUDA once initialised), numpy and ``random`` on exit: what
+    runs inside may seed them (the policy's rebuild for the dataset's timestep table seeds them with the model's
+    seed, as SB3's set-up does at construction) without rewinding the caller's draws. (A seed torch queues for a
+    CUDA that is not initialised yet stays queued: torch offers no way to read it back.)"""
     np_state, py_state = np.random.get_state(), random.getstate()
     with th.random.fork_rng(devices=range(th.cuda.device_count()) if th.cuda.is_initialized() else []):
         try:
@@ -197,9 +204,9 @@ class DRDT3(BaseAlgorithm):
     :param window_sampling: which end of each training window is drawn uniformly over the dataset's
         steps (:meth:`TrajectoryBuffer.sample`): ``"start"`` (Decision Transformer's sampling; the
         diffusion loss, which trains on the newest step only, then never sees an episode's first
-        ``K - 1`` steps and sees its last one ``K`` times as often, in episodes of ``K`` steps or more) or ``"end"`` (every step equally
-        often the newest, short windows at episode starts as when acting; not in the paper, measured on
-        medium-replay in ``benchmarks/README.md``).
+        ``K - 1`` steps and sees its last one ``K`` times as often, in episodes of ``K`` steps or more)
+        or ``"end"`` (every step equally often the newest, short windows at episode starts as when
+        acting; not in the paper, measured on medium-replay in ``benchmarks/README.md``).
     :param precision: ``"fp32"`` or ``"bf16"``: run the training forward in bfloat16 autocast (AMX or
         AVX512-BF16 on recent Intel and AMD CPUs, tensor cores on CUDA). Master weights, optimizer state, the diffusion
         noise and the losses stay fp32. Falls back to fp32 with a warning where bf16 is unsupported.
@@ -318,7 +325,8 @@ class DRDT3(BaseAlgorithm):
             raise ValueError(
                 f"policy_kwargs sets {', '.join(clash)}, which is an argument of {type(self).__name__} itself (the "
                 "algorithm passes it to the policy and saves it with the model): give it as "
-                + ", ".join(f"{type(self).__name__}(..., {name}=...)" for name in clash) + " and drop it from policy_kwargs."
+                + ", ".join(f"{type(self).__name__}(..., {name}=...)" for name in clash)
+                + " and drop it from policy_kwargs."
             )
         self.dataset = dataset
         self.seed = seed
@@ -368,7 +376,9 @@ class DRDT3(BaseAlgorithm):
         self.max_grad_norm = max_grad_norm
         # Without a seed, drawn from numpy's global generator (not the OS), so that a global seed
         # (`set_random_seed(s)` before building the model) makes training reproducible, as with SB3's algorithms.
-        self._rng = np.random.default_rng(seed if seed is not None else np.random.randint(2**63 - 1, dtype=np.int64))
+        # (`load` builds the model unseeded and then sets the saved generator: it takes no draw)
+        self._rng = np.random.default_rng(
+            seed if seed is not None or _LOADING.get() else np.random.randint(2**63 - 1, dtype=np.int64))
         # The dataset's reference scores (for normalised scores), kept when the dataset is not.
         self.ref_min_score: float | None = None
         self.ref_max_score: float | None = None
@@ -731,7 +741,10 @@ class DRDT3(BaseAlgorithm):
         step_seed = int(self._rng.integers(2**62))
         devices = [self.device.index or 0] if self.device.type == "cuda" else []
         with th.random.fork_rng(devices=devices):
-            th.manual_seed(step_seed)
+            if devices:
+                th.manual_seed(step_seed)
+            else:  # (th.manual_seed would also queue the seed for CUDA, changing a GPU's generator outside the fork)
+                th.random.default_generator.manual_seed(step_seed)
             return self._gradient_step(batch)
 
     def _gradient_step(self, batch: TrajectoryBatch) -> dict[str, th.Tensor | float]:
@@ -1033,14 +1046,21 @@ class DRDT3(BaseAlgorithm):
                 force_reset=force_reset,
                 **kwargs,
             )
-        except pickle.UnpicklingError as error:  # (SB3 reads the .pth members with torch.load(weights_only=True))
+        except (pickle.UnpicklingError, EOFError, RuntimeError) as error:  # (SB3: torch.load(weights_only=True))
             where = repr(str(path)) if isinstance(path, (str, os.PathLike)) else "the file object"
             asked = re.search(r"GLOBAL ([\w.]+)", str(error))
+            if not asked:
+                if isinstance(error, RuntimeError) and "PytorchStreamReader" not in str(error):
+                    raise
+                raise ModelFileError(
+                    f"Model file {where} is truncated or corrupt: a weights member (policy.pth, policy.optimizer.pth, "
+                    f"pytorch_variables.pth) cannot be read ({type(error).__name__}: {str(error).splitlines()[0]}). "
+                    "Load an intact copy, e.g. an earlier checkpoint, or save the model again."
+                ) from error
             raise UnsafeModelError(
                 f"Refusing to load {where}: one of its weights members (policy.pth, policy.optimizer.pth, "
-                "pytorch_variables.pth) holds pickled objects beyond tensors"
-                + (f" (it asks for `{asked.group(1)}`)" if asked else "")
-                + ", which DRDT3's files never do. Load an intact copy, or one saved by model.save."
+                f"pytorch_variables.pth) holds pickled objects beyond tensors (it asks for `{asked.group(1)}`), which "
+                "DRDT3's files never do. Load an intact copy, or one saved by model.save."
             ) from error
         finally:
             _LOADING.reset(token)

@@ -188,7 +188,12 @@ def _allowed_class(module: str, name: str) -> type | None:
     return None
 
 
+# numpy's dtype flags for objects and pointers (NPY_ITEM_REFCOUNT, NPY_LIST_PICKLE, NPY_ITEM_IS_POINTER)
+_POINTER_FLAGS = 1 | 2 | 4
+
+
 def _is_dtype(obj: Any) -> bool:
+    """Whether ``obj`` is a numpy dtype (imported lazily, as everywhere in this module)."""
     import numpy as np
 
     return isinstance(obj, np.dtype)
@@ -256,19 +261,25 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
             self._check_build_state(self.stack[-2], self.stack[-1])
         flags = getattr(self.stack[-2], "flags", None) if len(self.stack) >= 2 and _is_dtype(self.stack[-2]) else None
         pickle._Unpickler.load_build(self)
-        if flags is not None and self.stack[-1].flags != flags:
-            # (a dtype's flags say how numpy treats its arrays' bytes: cleared object flags would make the file's
-            # bytes object pointers)
-            raise UnsafeModelError(
-                f"Refusing to load {self.what}: it changes a numpy dtype's flags ({flags} -> {self.stack[-1].flags}), "
-                "which no pickled dtype does; the file is crafted to make numpy read raw bytes as objects."
-            )
+        if flags is not None:
+            # A dtype's flags say how numpy treats its arrays' bytes (as objects, as pointers). A structured
+            # dtype's BUILD sets its fields, which legitimately sets flags (16: needs the Python API; 128:
+            # aligned); any other dtype's BUILD changes none, and no dtype of DRDT3's files holds objects.
+            dtype = self.stack[-1]
+            if dtype.hasobject or (dtype.flags & _POINTER_FLAGS) or (dtype.fields is None and dtype.flags != flags):
+                raise UnsafeModelError(
+                    f"Refusing to load {self.what}: it changes a numpy dtype's flags ({flags} -> {dtype.flags}), "
+                    "which no pickled dtype of DRDT3's files does; a file crafted so could make numpy read its "
+                    f"bytes as object pointers. If you trust the file's origin, load it with `{self.trusted_call}`; "
+                    f"or {self._replace_hint()}."
+                )
 
     def _check_build_state(self, obj: Any, state: Any) -> None:
         """Refuse the states no DRDT3 file holds and that subvert an allowed type: an object dtype (its
         arrays' elements are objects, never in DRDT3's files), and dunder attributes (``__class__`` in a
         slot state re-classes the object)."""
-        if _is_dtype(obj) and obj.hasobject:
+        if (_is_dtype(obj) and obj.hasobject) or (
+                isinstance(state, tuple) and any(_is_dtype(part) and part.hasobject for part in state)):
             raise UnsafeModelError(
                 f"Refusing to load {self.what}: it holds a numpy object dtype (arrays of Python objects), which "
                 "DRDT3's files never hold. If you trust the file's origin, load it with "
@@ -449,8 +460,8 @@ def atomic_target(path: str | os.PathLike, suffix: str = "zip") -> Iterator[path
     target = pathlib.Path(path)
     if target.suffix == "" and suffix:
         target = target.with_name(f"{target.name}.{suffix}")
-    if target.is_symlink():  # (SB3's save writes through a link, e.g. best.zip -> run_7.zip: so replace its target)
-        target = target.resolve()
+    if target.is_symlink() and not target.is_dir():  # (SB3 writes through a file link, e.g. best.zip -> run_7.zip)
+        target = pathlib.Path(os.path.realpath(target))
     if target.is_dir():  # SB3's rule for a destination that is a folder
         warnings.warn(f"Path '{target}' is a folder. Will save instead to {target}_2", stacklevel=3)
         target = target.with_name(f"{target.name}_2")
@@ -508,6 +519,7 @@ def _corrupt(name: str, problem: str) -> ModelFileError:
 
 
 def _lacks(name: str, missing: list[str], names: list[str]) -> ModelFileError:
+    """The error for a zip without the ``missing`` members of a model file (``names``: the members it has)."""
     return ModelFileError(
         f"Model file {name} lacks {missing} (members: {names}): it is not a model saved by "
         "DRDT3.save (or it is damaged). Load a file written by model.save."
@@ -542,9 +554,14 @@ def _read_data(raw: bytes, name: str) -> dict[str, Any]:
     if isinstance(module, str) and module.split(".")[0] in ("stable_baselines3", "sb3_contrib"):
         init = policy_class.get("__init__")
         policy = init.split()[1].rsplit(".", 1)[0] if isinstance(init, str) and init.startswith("<function ") else "?"
+        # (stable_baselines3.sac.policies -> SAC, sb3_contrib.tqc.policies -> TQC; the shared
+        # stable_baselines3.common.policies serve PPO, A2C and others)
+        parts = module.split(".")
+        algo = parts[1].upper() if len(parts) > 2 and parts[1] != "common" else None
+        how = f"{algo}.load(path)" if algo else "the class that saved it (e.g. PPO.load or A2C.load)"
         raise ModelFileError(
             f"Model file {name} is a model of another algorithm (its policy is {module}.{policy}, not a "
-            "sb3_drdt3 SeqPolicy): load it with the class that saved it (e.g. PPO.load or SAC.load)."
+            f"sb3_drdt3 SeqPolicy): load it with {how}."
         )
     if missing:  # (the members; after the check above, which names a foreign model's algorithm instead)
         raise _lacks(name, missing, names)

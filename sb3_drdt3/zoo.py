@@ -750,10 +750,12 @@ def _check_wrappers(hyperparams: dict[str, Any], where: str) -> None:
                     obj = None
             if not (isinstance(obj, type) and issubclass(obj, base)):
                 raise ValueError(
-                    f"{where} sets {key}: {entry!r}, which is not a {base.__name__} class this package will "
-                    f"import for a run folder (rl-zoo would call it, and a config from elsewhere could name any "
-                    f"function). Allowed: {base.__name__} subclasses in {', '.join(_WRAPPER_PACKAGES)}, or in a "
-                    "module you import before calling sb3_drdt3.zoo.enjoy; else remove the key from the file."
+                    f"{where} sets {key}: {entry!r}, which is not a {base.__name__} class of a module enjoy may "
+                    "import for a run folder (rl-zoo would call it with the file's arguments, and a config from "
+                    f"elsewhere could name any function). Allowed: {base.__name__} subclasses in "
+                    f"{', '.join(_WRAPPER_PACKAGES)}, or in a module imported first: on the command line "
+                    "`--gym-packages <the module that defines it>`, in Python an import before sb3_drdt3.zoo.enjoy; "
+                    "else remove the key from the file."
                 )
 
 

@@ -541,6 +541,17 @@ def test_learn_does_not_rewind_the_callers_global_generators(episodes):
     assert (random.random(), np.random.rand(), th.rand(1).item()) == expected
 
 
+def test_loading_takes_no_draw_from_the_global_generators(episodes, tmp_path):
+    """``load`` of an unseeded model builds it and sets the saved generator: numpy's global stream is untouched
+    (a seeded model's load seeds the global generators with its seed, as SB3's load does)."""
+    make_model(episodes, seed=None).save(tmp_path / "m")
+    np.random.seed(1)
+    expected = np.random.rand()
+    np.random.seed(1)
+    DRDT3.load(tmp_path / "m", env=ToyTargetEnv())
+    assert np.random.rand() == expected
+
+
 def test_load_with_a_seed_restarts_the_training_stream(episodes, tmp_path):
     """``load(path)`` resumes the saved random stream exactly; ``load(path, seed=s)`` (rl-zoo's
     ``--trained-agent ... --seed s``) trains as seed ``s`` says: two seeds, two runs; one seed, one run."""

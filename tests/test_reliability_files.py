@@ -256,12 +256,19 @@ def test_crafted_dtypes_and_dunder_states_are_refused(model, tmp_path):
         rewrite_data(tmp_path / "good.zip", tmp_path / "odd.zip", "observation_space", payload)
         with pytest.raises(UnsafeModelError, match=rf"entry 'observation_space'.*{message}"):
             DRDT3.load(tmp_path / "odd.zip")
-    # plain dtypes and arrays still load
-    for dtype in ("float32", "float64", "int64", "bool", "uint8"):
-        array = np.arange(4).astype(dtype)
-        loaded = safe_loads(pickle.dumps(array, protocol=4))
-        assert loaded.dtype == array.dtype and loaded.dtype.flags == array.dtype.flags
-        np.testing.assert_array_equal(loaded, array)
+    with pytest.raises(UnsafeModelError, match="object dtype"):  # (an honest object array: not in DRDT3's files)
+        safe_loads(pickle.dumps(np.array([1, None], dtype=object), protocol=4))
+    # plain, non-native and structured dtypes (whose BUILD sets their fields, and flags) still load
+    structured = [np.dtype([("step", "<i8"), ("score", "<f4")]), np.dtype([("a", "<f8"), ("b", "u1")], align=True),
+                  np.dtype([("pos", "<f4", (3,)), ("inner", [("x", ">i2"), ("y", "<f8")])])]
+    for dtype in ("float32", "float64", "int64", "bool", "uint8", ">f8", *structured):
+        array = np.zeros(4, dtype=dtype)
+        for protocol in (2, 4, 5):  # (as pickle itself loads them: numpy < protocol 5 gives '>f8' back native)
+            payload = pickle.dumps(array, protocol=protocol)
+            loaded, reference = safe_loads(payload), pickle.loads(payload)
+            assert loaded.dtype == reference.dtype and loaded.dtype.flags == reference.dtype.flags, (dtype, protocol)
+            assert loaded.dtype.fields == array.dtype.fields or array.dtype.fields is None
+            assert loaded.tobytes() == reference.tobytes()
 
 
 def test_schedule_functions_need_the_opt_in(tmp_path):
@@ -326,12 +333,14 @@ def test_files_of_other_kinds_get_an_error_naming_the_file_and_the_fix(model, tm
     """Another SB3 algorithm's zip, a zip missing a member or an entry, an encrypted or oddly compressed
     member, a pathologically nested 'data' and code in a weights member: each a ModelFileError (or, for
     code, an UnsafeModelError) naming the file, never a bare KeyError / RuntimeError / RecursionError."""
-    from stable_baselines3 import SAC
+    from stable_baselines3 import SAC, TD3
 
-    SAC("MlpPolicy", "Pendulum-v1", buffer_size=10, policy_kwargs=dict(net_arch=[4]), device="cpu").save(tmp_path / "sac")
-    for trusted in (False, True):
-        with pytest.raises(ModelFileError, match=r"sac.zip.*another algorithm.*SACPolicy.*SAC.load"):
-            DRDT3.load(tmp_path / "sac.zip", trusted=trusted)
+    for algo in (SAC, TD3):
+        name = algo.__name__
+        algo("MlpPolicy", "Pendulum-v1", buffer_size=10, policy_kwargs=dict(net_arch=[4]), device="cpu").save(tmp_path / name)
+        for trusted in (False, True):
+            with pytest.raises(ModelFileError, match=rf"{name}.zip.*another algorithm.*{name}Policy.*{name}.load\(path\)"):
+                DRDT3.load(tmp_path / f"{name}.zip", trusted=trusted)
     model.save(tmp_path / "m.zip")
     good = _members(tmp_path / "m.zip")
     no_optimizer = _write_members(tmp_path / "no_opt.zip", {k: v for k, v in good.items() if k != "policy.optimizer.pth"})
@@ -364,6 +373,10 @@ def test_files_of_other_kinds_get_an_error_naming_the_file_and_the_fix(model, tm
         (tmp_path / name).write_bytes(bytes(content))
         with pytest.raises(ModelFileError, match=rf"{name}.*truncated or corrupt"):
             DRDT3.load(tmp_path / name)
+    for content in (np.random.default_rng(0).bytes(300), good["policy.pth"][:40]):  # garbage, a cut-off member
+        path = _write_members(tmp_path / "damaged.zip", {**good, "policy.pth": content})
+        with pytest.raises(ModelFileError, match=r"damaged.zip.*truncated or corrupt.*weights member"):
+            DRDT3.load(path)
     marker = tmp_path / "ran"
     buffer = io.BytesIO()
     th.save({"x": _Exec(f"open({str(marker)!r}, 'w').write('pth')")}, buffer)
@@ -390,6 +403,12 @@ def test_a_save_through_a_link_or_onto_a_private_file_behaves_as_sb3s(model, tmp
     assert (tmp_path / "best.zip").is_symlink()
     assert stat.S_IMODE((tmp_path / "run_7.zip").stat().st_mode) == 0o600
     np.testing.assert_array_equal(actions(DRDT3.load(tmp_path / "run_7.zip")), actions(other))
+    # a link to a folder: SB3's rule for a folder (save beside it as <name>_2), at the link's place
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "latest.zip").symlink_to(tmp_path / "runs")
+    with pytest.warns(UserWarning, match="is a folder"):
+        other.save(tmp_path / "latest.zip")
+    assert (tmp_path / "latest.zip_2").is_file() and not any((tmp_path / "runs").iterdir())
 
 
 def test_a_save_that_fails_midway_keeps_the_previous_file(model, tmp_path, monkeypatch):
