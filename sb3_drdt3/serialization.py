@@ -245,8 +245,11 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
 
     def load_build(self) -> None:
         """The BUILD opcode (``stack[-1]`` is the state, ``stack[-2]`` the object), screened by :func:`_may_build`."""
-        if len(self.stack) >= 2 and not _may_build(self.stack[-2]):
-            obj = self.stack[-2]
+        if len(self.stack) < 2:  # (a malformed pickle: the stock BUILD raises)
+            pickle._Unpickler.load_build(self)
+            return
+        obj = self.stack[-2]
+        if not _may_build(obj):
             cls = obj if isinstance(obj, type) else type(obj)
             named = f"`{cls.__module__}.{cls.__qualname__}`"
             raise UnsafeModelError(
@@ -257,18 +260,16 @@ class SafeUnpickler(pickle._Unpickler):  # the Python unpickler: the C one canno
                 "its code does not expect. If you trust the file's origin, load it with "
                 f"`{self.trusted_call}`; or {self._replace_hint()}."
             )
-        if len(self.stack) >= 2:
-            self._check_build_state(self.stack[-2], self.stack[-1])
-        flags = getattr(self.stack[-2], "flags", None) if len(self.stack) >= 2 and _is_dtype(self.stack[-2]) else None
+        self._check_build_state(obj, self.stack[-1])
+        flags = obj.flags if _is_dtype(obj) else None
         pickle._Unpickler.load_build(self)
         if flags is not None:
             # A dtype's flags say how numpy treats its arrays' bytes (as objects, as pointers). A structured
             # dtype's BUILD sets its fields, which legitimately sets flags (16: needs the Python API; 128:
             # aligned); any other dtype's BUILD changes none, and no dtype of DRDT3's files holds objects.
-            dtype = self.stack[-1]
-            if dtype.hasobject or (dtype.flags & _POINTER_FLAGS) or (dtype.fields is None and dtype.flags != flags):
+            if (obj.flags & _POINTER_FLAGS) or (obj.fields is None and obj.flags != flags):
                 raise UnsafeModelError(
-                    f"Refusing to load {self.what}: it changes a numpy dtype's flags ({flags} -> {dtype.flags}), "
+                    f"Refusing to load {self.what}: it changes a numpy dtype's flags ({flags} -> {obj.flags}), "
                     "which no pickled dtype of DRDT3's files does; a file crafted so could make numpy read its "
                     f"bytes as object pointers. If you trust the file's origin, load it with `{self.trusted_call}`; "
                     f"or {self._replace_hint()}."
@@ -518,11 +519,11 @@ def _corrupt(name: str, problem: str) -> ModelFileError:
     )
 
 
-def _lacks(name: str, missing: list[str], names: list[str]) -> ModelFileError:
-    """The error for a zip without the ``missing`` members of a model file (``names``: the members it has)."""
+def _lacks(name: str, what: str) -> ModelFileError:
+    """The error for a zip without ``what`` (members, or ``data`` entries) every model file has."""
     return ModelFileError(
-        f"Model file {name} lacks {missing} (members: {names}): it is not a model saved by "
-        "DRDT3.save (or it is damaged). Load a file written by model.save."
+        f"Model file {name} lacks {what}: it is not a model saved by DRDT3.save (or it is damaged). Load a file "
+        "written by model.save."
     )
 
 
@@ -536,7 +537,7 @@ def _read_data(raw: bytes, name: str) -> dict[str, Any]:
                 raise _corrupt(name, f"member {bad!r} fails its CRC check")
             missing = [member for member in REQUIRED_MEMBERS if member not in names]
             if "data" not in names:
-                raise _lacks(name, missing, names)
+                raise _lacks(name, f"{missing} (members: {names})")
             text = archive.read("data").decode("utf-8")
     except ModelFileError:
         raise
@@ -564,13 +565,10 @@ def _read_data(raw: bytes, name: str) -> dict[str, Any]:
             f"sb3_drdt3 SeqPolicy): load it with {how}."
         )
     if missing:  # (the members; after the check above, which names a foreign model's algorithm instead)
-        raise _lacks(name, missing, names)
+        raise _lacks(name, f"{missing} (members: {names})")
     missing = [entry for entry in REQUIRED_ENTRIES if entry not in data]
     if missing:
-        raise ModelFileError(
-            f"Model file {name} lacks the entries {missing} of its 'data' member: it is not a model saved by "
-            "DRDT3.save (or it is damaged). Load a file written by model.save."
-        )
+        raise _lacks(name, f"the entries {missing} of its 'data' member")
     return data
 
 

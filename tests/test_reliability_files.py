@@ -357,19 +357,14 @@ def test_files_of_other_kinds_get_an_error_naming_the_file_and_the_fix(model, tm
         DRDT3.load(deep)
     raw = (tmp_path / "m.zip").read_bytes()
     with zipfile.ZipFile(tmp_path / "m.zip") as archive:
-        offset = archive.getinfo("data").header_offset
-    for name, patch in (("encrypted.zip", lambda b: b.__setitem__(offset + 6, b[offset + 6] | 1)),
-                        ("method99.zip", lambda b: b.__setitem__(slice(offset + 8, offset + 10), (99).to_bytes(2, "little")))):
+        local = archive.getinfo("data").header_offset
+    central = [i for i in range(len(raw) - 46) if raw[i : i + 4] == b"PK\x01\x02"  # data's central directory entry
+               and raw[i + 46 : i + 46 + int.from_bytes(raw[i + 28 : i + 30], "little")] == b"data"]
+    # (the general-purpose flags and the compression method: at +6 / +8 in the local header, 2 bytes later centrally)
+    for name, field, change in (("encrypted.zip", 6, lambda flags: flags | 1), ("method99.zip", 8, lambda _: 99)):
         content = bytearray(raw)
-        patch(content)
-        i = raw.find(b"PK\x01\x02")  # the same flag / method in data's central directory entry
-        while i != -1:
-            if raw[i + 46 : i + 46 + int.from_bytes(raw[i + 28 : i + 30], "little")] == b"data":
-                if name == "encrypted.zip":
-                    content[i + 8] |= 1
-                else:
-                    content[i + 10 : i + 12] = (99).to_bytes(2, "little")
-            i = raw.find(b"PK\x01\x02", i + 4)
+        for at in (local + field, *(i + field + 2 for i in central)):
+            content[at : at + 2] = change(int.from_bytes(content[at : at + 2], "little")).to_bytes(2, "little")
         (tmp_path / name).write_bytes(bytes(content))
         with pytest.raises(ModelFileError, match=rf"{name}.*truncated or corrupt"):
             DRDT3.load(tmp_path / name)
