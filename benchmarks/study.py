@@ -212,6 +212,8 @@ GRIDS: dict[str, dict] = {
     "amd_hm": dict(steps=20_000, eval_every=2000, runs=[
         *[(a, _HM, s) for s in (0, 1, 2) for a in ("dt", "drdt3_end")],
         *[("drdt3", _HM, s) for s in (0, 1, 2)],
+        # session 19: the recipe that led on medium-replay (end-aligned windows + the refiner that sees the state)
+        *[("drdt3_end_state", _HM, s) for s in (0, 1, 2)],
     ]),
 }
 
