@@ -600,6 +600,47 @@ def ingredient_ladder(runs: list[dict], dataset: str) -> tuple[list[int], list[d
     return seeds, rows
 
 
+# two-sided 5 % critical values of Student's t by degrees of freedom (a df between two keys uses the smaller key:
+# conservative)
+_T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26, 10: 2.23, 12: 2.18,
+        15: 2.13, 20: 2.09, 25: 2.06, 30: 2.04, 40: 2.02, 60: 2.00, 120: 1.98}
+
+
+def t95(df: int) -> float:
+    """The two-sided 5 % critical value of Student's t at ``df`` degrees of freedom (rounded down to a table key)."""
+    return _T95[max(k for k in _T95 if k <= df)]
+
+
+def refiner_pairs(runs: list[dict]) -> list[dict]:
+    """Does the refiner help? Paired over every finished run with a refiner, per dataset and all together.
+
+    Each run's final model acted three ways on the curve's evaluation episodes: refined with the deterministic
+    sampler (the curve's last point), with the paper's stochastic sampler, and with its coarse action alone (the
+    refiner bypassed). Per group: ``n`` runs, the three means, the paired differences from the deterministic
+    refined score (mean, standard error, and ``t95`` at n - 1 df: a |difference| above ``t95 * se`` passes a
+    t-test at 5 %), and the refined minus coarse action MSE on the fixed windows, relative to the coarse MSE.
+    """
+    rs = [r for r in runs if {"coarse_only_normalized_mean", "stochastic_normalized_mean"} <= r.keys()]
+    groups = [(ds, [r for r in rs if r["dataset"] == ds]) for ds in dict.fromkeys(r["dataset"] for r in rs)]
+    if len(groups) > 1:
+        groups.append(("all", rs))
+    out = []
+    for name, group in groups:
+        det = np.array([r["normalized_mean"] for r in group])
+        row = {"group": name, "n": len(group), "refined": float(det.mean())}
+        for field, label in (("coarse_only_normalized_mean", "bypassed"), ("stochastic_normalized_mean", "stochastic")):
+            diff = np.array([r[field] for r in group]) - det
+            row[label] = float(np.mean([r[field] for r in group]))
+            row[f"{label}_minus_refined"] = float(diff.mean())
+            row[f"{label}_se"] = float(diff.std(ddof=1) / np.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+        rel = [r["curve"][-1]["refined_mse"] / r["curve"][-1]["coarse_mse"] - 1 for r in group
+               if "refined_mse" in r["curve"][-1]]
+        row["mse_refined_vs_coarse"] = float(np.mean(rel)) if rel else float("nan")
+        row["t95"] = t95(len(group) - 1) if len(group) > 1 else float("nan")
+        out.append(row)
+    return out
+
+
 def _fmt(values: list[float]) -> str:
     if not values:
         return "—"
@@ -741,6 +782,25 @@ def write_report(runs: list[dict], grid: str) -> None:
                              + (f"{np.mean(stoch):.1f}" if stoch else "—") + " | "
                              + (f"{np.mean(bypass):.1f}" if bypass else "—") + " | "
                              + " ".join(f"{v:.0f}" for v in curve) + " |")
+        lines.append("")
+    pooled = refiner_pairs(sel)
+    if pooled:
+        lines += ["## Does the refiner help? Paired over every finished run with a refiner (all recipes)", "",
+                  "The same final models acting three ways on the curve's evaluation episodes: refined (the "
+                  "deterministic sampler, the curve's last point), with the paper's stochastic sampler, and with the "
+                  "coarse action alone (the refiner bypassed). Differences are paired per run, ± one standard error; "
+                  "|difference| > t95 x SE passes a t-test at 5 %. Action MSE: refined over coarse on the fixed "
+                  "windows, minus 1.", "",
+                  "| dataset | runs | refined | bypassed - refined ± SE | stochastic - refined ± SE | t95 | "
+                  "refined MSE vs coarse |", "|---|---|---|---|---|---|---|"]
+        for row in pooled:
+            se = {k: f" ± {row[k + '_se']:.1f}" if np.isfinite(row[k + "_se"]) else "" for k in ("bypassed", "stochastic")}
+            lines.append(f"| {row['group']} | {row['n']} | {row['refined']:.1f} | "
+                         f"{row['bypassed_minus_refined']:+.1f}{se['bypassed']} | "
+                         f"{row['stochastic_minus_refined']:+.1f}{se['stochastic']} | "
+                         + (f"{row['t95']:.2f}" if np.isfinite(row["t95"]) else "—") + " | "
+                         + (f"{100 * row['mse_refined_vs_coarse']:+.1f} %" if np.isfinite(row["mse_refined_vs_coarse"])
+                            else "—") + " |")
         lines.append("")
     cond = [r for r in sel if "conditioning" in r]
     if cond:

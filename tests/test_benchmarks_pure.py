@@ -384,3 +384,54 @@ def test_score_gap_is_over_the_seeds_both_algorithms_have(study):
     assert gap["tail"] == pytest.approx((100 / 3 + 90 / 3) / 2 - (15 / 3 + 35 / 3) / 2)
     assert np.isfinite(gap["last_se"]) and not np.isfinite(gap["best_se"])  # (2 seeds: the last has a lower bound only)
     assert study.score_gap(runs, "hopper-medium-replay", ("x", "dt"))["seeds"] == []
+
+
+def test_refiner_pairs_are_paired_over_runs_per_dataset_and_together(study):
+    """bypassed - refined and stochastic - refined, paired per run (the same final model), worked out by hand;
+    a run without the bypassed score is left out; the t critical value is Student's at n - 1 df."""
+    def rec(ds, det, bypass, stoch, mse=(0.1, 0.1)):
+        return {"dataset": ds, "normalized_mean": det, "coarse_only_normalized_mean": bypass,
+                "stochastic_normalized_mean": stoch, "curve": [{"coarse_mse": mse[0], "refined_mse": mse[1]}]}
+
+    runs = [rec("hopper-medium", 10.0, 14.0, 9.0, (0.1, 0.11)), rec("hopper-medium", 20.0, 22.0, 25.0, (0.2, 0.2)),
+            rec("hopper-medium", 30.0, 36.0, 31.0, (0.1, 0.12)), rec("hopper-medium-replay", 5.0, 0.0, 5.0),
+            rec("hopper-medium-replay", 7.0, 1.0, 8.0), {"dataset": "hopper-medium", "normalized_mean": 99.0}]
+    rows = {row["group"]: row for row in study.refiner_pairs(runs)}
+    assert list(rows) == ["hopper-medium", "hopper-medium-replay", "all"]
+    hm = rows["hopper-medium"]
+    assert hm["n"] == 3 and hm["refined"] == pytest.approx(20.0) and hm["bypassed"] == pytest.approx(24.0)
+    assert hm["bypassed_minus_refined"] == pytest.approx(4.0)  # differences 4, 2, 6
+    assert hm["bypassed_se"] == pytest.approx(2.0 / np.sqrt(3))  # their sample std is 2
+    assert hm["stochastic_minus_refined"] == pytest.approx(5.0 / 3)  # -1, 5, 1
+    assert hm["mse_refined_vs_coarse"] == pytest.approx((0.1 + 0.0 + 0.2) / 3)
+    assert hm["t95"] == pytest.approx(4.30)
+    assert rows["hopper-medium-replay"]["bypassed_minus_refined"] == pytest.approx(-5.5)
+    assert rows["all"]["n"] == 5 and rows["all"]["bypassed_minus_refined"] == pytest.approx((12 - 11) / 5)
+    assert study.refiner_pairs(runs[:3])[-1]["group"] == "hopper-medium"  # one dataset: no "all" row
+    assert study.refiner_pairs([runs[-1]]) == []
+    assert study.t95(19) == pytest.approx(2.13) and study.t95(1) == pytest.approx(12.71)  # 19 rounds down to 15 df
+
+
+def test_ddim_chain_returns_the_point_an_oracle_denoiser_knows():
+    """benchmarks/refiner_samplers.py: with the exact noise predictor of a point mass at a0 (eps = (a - sqrt(abar) a0)
+    / sqrt(1 - abar)), the deterministic DDIM chain lands on a0 from any start, and the one-shot estimate at the first
+    step of the probe's chain is a0 too."""
+    import torch as th
+
+    from sb3_drdt3.nn import DiffusionRefiner
+
+    samplers = load_script("refiner_samplers")
+    refiner = DiffusionRefiner(3, n_steps=5)
+    a0 = th.tensor([[0.3, -0.7, 0.9], [-0.2, 0.0, 0.5]])
+
+    class Oracle(th.nn.Module):
+        def forward(self, a, i, cond):
+            abar = refiner.alphas_cumprod[i - 1, None]
+            return (a - abar.sqrt() * a0) / (1 - abar).sqrt()
+
+    refiner.model = Oracle()
+    for start in (th.zeros_like(a0), th.full_like(a0, 2.5)):
+        th.testing.assert_close(samplers.ddim_chain(refiner, a0, start), a0, rtol=0, atol=1e-5)
+    # a wrong denoiser (always eps = 0) does not: the chain only rescales its start
+    refiner.model = type("Zero", (th.nn.Module,), {"forward": lambda self, a, i, c: th.zeros_like(a)})()
+    assert not th.allclose(samplers.ddim_chain(refiner, a0, th.full_like(a0, 0.5)), a0, atol=0.1)
