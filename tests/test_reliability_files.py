@@ -129,6 +129,39 @@ def test_models_drdt3_saves_load_by_default_without_unrestricted_unpickling(vari
         np.testing.assert_array_equal(actions(loaded), actions(model))
 
 
+def test_a_file_loaded_by_another_of_the_three_classes_warns_naming_the_class_that_saved_it(model, tmp_path):
+    """DT, DT3 and DRDT3 share one policy, so DRDT3.load reads a DT file (and DT.load a DRDT3 one); the model
+    acts as saved, but its class is the loader's: a warning names the class to load it with. The saving class's
+    own load is silent, and a zip that does not record its class (older versions) loads silently."""
+    import warnings
+
+    from sb3_drdt3 import DT3
+
+    dt = DT("MlpSeqPolicy", ToyEnv(), dataset=toy_episodes(), batch_size=8, context_len=3, seed=0,
+            policy_kwargs={"embed_dim": 16, "n_heads": 1})
+    dt.learn(2, log_interval=None)
+    dt.save(tmp_path / "dt")
+    model.save(tmp_path / "drdt3")
+    for cls, path, saved in ((DRDT3, "dt", "DT"), (DT3, "dt", "DT"), (DT, "drdt3", "DRDT3")):
+        with pytest.warns(UserWarning, match=rf"holds a {saved} model, loaded here as a {cls.__name__}.*"
+                                             rf"{saved}\.load\(path\)"):
+            loaded = cls.load(tmp_path / path)
+        assert type(loaded) is cls
+    np.testing.assert_array_equal(actions(loaded), actions(model))  # (DT.load of the DRDT3 file acts as DRDT3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert type(DT.load(tmp_path / "dt")) is DT and type(DRDT3.load(tmp_path / "drdt3")) is DRDT3
+        with zipfile.ZipFile(tmp_path / "dt.zip") as archive:
+            members = {name: archive.read(name) for name in archive.namelist()}
+        data = json.loads(members["data"])
+        assert data.pop("_saved_by") == "DT"
+        members["data"] = json.dumps(data).encode()
+        with zipfile.ZipFile(tmp_path / "old.zip", "w") as archive:
+            for name, content in members.items():
+                archive.writestr(name, content)
+        assert type(DRDT3.load(tmp_path / "old.zip")) is DRDT3
+
+
 def test_a_crafted_pickle_is_refused_naming_the_type_and_runs_nothing(model, tmp_path):
     model.save(tmp_path / "good.zip")
     marker = tmp_path / "pwned"
