@@ -16,6 +16,13 @@ dataset action of:
 plus the per-step noise-prediction error (the diffusion loss at each i, on the same windows, fixed noise)
 and the least-squares slope of each sampler's action on the coarse one.
 
+``--headroom`` adds what the refiner could have learnt: the dataset's episodes are split in two halves; an MLP
+probe (2 hidden layers of 256, Adam, early-stopped on a tenth of its windows) fits the dataset action from the
+coarse action alone, and another from the coarse action and the normalised state, on windows of one half; both
+are scored, next to the coarse and refined actions, on windows of the other half (the trained model saw every
+episode, the probes only theirs). A probe below the coarse MSE is information the refiner's condition carries
+and the coarse head leaves unused.
+
 Usage (finished run folders of ``study.py``; read only)::
 
     python benchmarks/refiner_samplers.py --runs benchmarks/runs/study/main/drdt3_end_state__hopper-medium-replay__s0 \\
@@ -99,6 +106,88 @@ def probe(model, n: int, k: int, seed: int) -> dict:
     return out
 
 
+class _Draws:
+    """Stands in for a Generator in ``TrajectoryBatch`` sampling: returns the given window indices."""
+
+    def __init__(self, index: np.ndarray) -> None:
+        self.index = index
+
+    def integers(self, low: int, high: int, size: int) -> np.ndarray:
+        return self.index[:size]
+
+
+def split_windows(model, n_train: int, n_eval: int, seed: int):
+    """Window tensors from two disjoint halves of the dataset's episodes: (train, eval), each
+    ``(states, actions, rtg, timesteps, mask)`` as :meth:`SeqPolicy.batch_to_tensors` gives them."""
+    buffer = model.setup_dataset()
+    rng = np.random.default_rng(seed)
+    ends = buffer._step_episode_end  # (N,) the exclusive end of each step's episode: an episode id
+    episodes = np.unique(ends)
+    train_eps = rng.permutation(episodes)[: len(episodes) // 2]
+    in_train = np.isin(ends, train_eps)
+    out = []
+    for steps, n in ((np.flatnonzero(in_train), n_train), (np.flatnonzero(~in_train), n_eval)):
+        batch = buffer.sample(n, model.context_len, rng=_Draws(rng.choice(steps, size=n)))
+        out.append(model.policy.batch_to_tensors(batch))
+    return out
+
+
+def fit_probe(x, y, steps: int, seed: int):
+    """An MLP x (n, d) -> y (n, A) fitted by MSE, early-stopped on the last tenth of the rows; returns it (eval mode)."""
+    import torch as th
+
+    th.manual_seed(seed)
+    n_val = max(1, len(x) // 10)
+    xt, yt, xv, yv = x[:-n_val], y[:-n_val], x[-n_val:], y[-n_val:]
+    net = th.nn.Sequential(th.nn.Linear(x.shape[1], 256), th.nn.SiLU(), th.nn.Linear(256, 256), th.nn.SiLU(),
+                           th.nn.Linear(256, y.shape[1]))
+    opt = th.optim.Adam(net.parameters(), lr=1e-3)
+    g = th.Generator().manual_seed(seed)
+    best, best_state = float("inf"), None
+    for step in range(steps):
+        idx = th.randint(0, len(xt), (512,), generator=g)
+        loss = (net(xt[idx]) - yt[idx]).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 100 == 99:
+            with th.no_grad():
+                val = float((net(xv) - yv).square().mean())
+            if val < best:
+                best, best_state = val, {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    return net.eval()
+
+
+def headroom(model, n_train: int, n_eval: int, steps: int, seed: int) -> dict:
+    """MSE on held-out episodes' windows of the coarse and refined actions and of the two probes (see the module doc)."""
+    import torch as th
+
+    policy = model.policy
+    (train, evaluation) = split_windows(model, n_train, n_eval, seed)
+
+    def features(tensors):
+        with th.inference_mode():
+            parts = [policy.coarse_and_condition(*[t[i:i + 4096] for t in tensors], last_only=True)
+                     for i in range(0, len(tensors[0]), 4096)]
+            coarse = th.cat([c for c, _ in parts])
+            state = policy.normalize_states(tensors[0][:, -1])
+            return coarse, th.cat([c for _, c in parts]), th.cat((coarse, state), dim=-1), tensors[1][:, -1]
+
+    coarse_t, _, with_state_t, target_t = features(train)
+    coarse_e, cond_e, with_state_e, target_e = features(evaluation)
+    with th.inference_mode():
+        refined = policy.refiner.sample(cond_e, deterministic=True)
+    out = {"n_train": n_train, "n_eval": n_eval, "mse": {
+        "coarse": float((coarse_e - target_e).square().mean()),
+        "ddpm_mean": float((refined - target_e).square().mean())}}
+    for name, xt, xe in (("probe_coarse", coarse_t, coarse_e), ("probe_coarse_state", with_state_t, with_state_e)):
+        net = fit_probe(xt.clone(), target_t.clone(), steps, seed)
+        with th.no_grad():
+            out["mse"][name] = float((net(xe).clamp(-1, 1) - target_e).square().mean())
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     import torch as th
 
@@ -109,6 +198,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n", type=int, default=4096, help="dataset windows (the study's diagnostics use 4096)")
     parser.add_argument("--k", type=int, default=32, help="stochastic chains averaged for ddpm_mean_of_k")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--headroom", action="store_true", help="also fit the probes on held-out episodes (see above)")
+    parser.add_argument("--probe-steps", type=int, default=3000, help="Adam steps of each --headroom probe")
     parser.add_argument("--out", type=Path, help="write the results here as JSON")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
@@ -118,13 +209,22 @@ def main(argv: list[str] | None = None) -> None:
         cls = sb3_drdt3.DT3 if algo.startswith("dt3") else sb3_drdt3.DRDT3
         model = cls.load(folder / "model.zip", dataset=DATASETS[dataset], device="cpu", compile=False)
         res = {"run": folder.name, "step": int(model.num_timesteps), **probe(model, args.n, args.k, args.seed)}
-        results.append(res)
         print(f"{folder.name} (step {res['step']}): " + ", ".join(f"{k} {v:.4f}" for k, v in res["mse"].items())
               + f"; eps MSE per step {[round(x, 3) for x in res['eps_mse_per_step']]}", flush=True)
+        if args.headroom:
+            res["headroom"] = headroom(model, 8 * args.n, args.n, args.probe_steps, args.seed)
+            print("  held-out episodes: " + ", ".join(f"{k} {v:.4f}" for k, v in res["headroom"]["mse"].items()),
+                  flush=True)
+        results.append(res)
     names = list(results[0]["mse"])
     print("\n| run | step | " + " | ".join(names) + " |\n|---|---|" + "---|" * len(names))
     for r in results:
         print(f"| {r['run']} | {r['step']} | " + " | ".join(f"{r['mse'][k]:.4f}" for k in names) + " |")
+    if args.headroom:
+        names = list(results[0]["headroom"]["mse"])
+        print("\nheld-out episodes:\n\n| run | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
+        for r in results:
+            print(f"| {r['run']} | " + " | ".join(f"{r['headroom']['mse'][k]:.4f}" for k in names) + " |")
     if args.out:
         args.out.write_text(json.dumps({"n": args.n, "k": args.k, "seed": args.seed, "results": results}, indent=1))
 

@@ -435,3 +435,34 @@ def test_ddim_chain_returns_the_point_an_oracle_denoiser_knows():
     # a wrong denoiser (always eps = 0) does not: the chain only rescales its start
     refiner.model = type("Zero", (th.nn.Module,), {"forward": lambda self, a, i, c: th.zeros_like(a)})()
     assert not th.allclose(samplers.ddim_chain(refiner, a0, th.full_like(a0, 0.5)), a0, atol=0.1)
+
+
+def test_refiner_headroom_windows_come_from_two_disjoint_halves_of_the_episodes():
+    """benchmarks/refiner_samplers.py --headroom: the probes fit on one half of the episodes and are scored on the
+    other; every window's states (newest and older) belong to an episode of its own half, found here by looking
+    each state up in the raw episodes."""
+    from toys import tiny_model, toy_episodes
+
+    samplers = load_script("refiner_samplers")
+    model = tiny_model()
+    episode_of = {obs.tobytes(): i for i, ep in enumerate(toy_episodes()) for obs in ep["observations"][:-1]}
+    halves = []
+    for states, _, _, _, mask in samplers.split_windows(model, 200, 100, seed=3):
+        assert states.shape[0] in (200, 100)
+        halves.append({episode_of[s.numpy().tobytes()] for s in states[mask]})
+        windows = [{episode_of[s.numpy().tobytes()] for s in w[m]} for w, m in zip(states, mask)]
+        assert all(len(w) == 1 for w in windows)  # (one episode per window)
+    assert halves[0] and halves[1] and not halves[0] & halves[1]
+    assert len(halves[0] | halves[1]) > len(toy_episodes()) // 2
+
+
+def test_refiner_headroom_probe_fits_a_nonlinear_function():
+    """The MLP probe recovers y = x^2 (what a linear fit cannot: its MSE would be Var(x^2) = 4/45 on U(-1, 1))."""
+    import torch as th
+
+    samplers = load_script("refiner_samplers")
+    g = th.Generator().manual_seed(0)
+    x = th.rand(4000, 1, generator=g) * 2 - 1
+    net = samplers.fit_probe(x, x.square(), steps=1500, seed=0)
+    with th.no_grad():
+        assert float((net(x) - x.square()).square().mean()) < 0.05 * 4 / 45
