@@ -1,7 +1,8 @@
 """Why does the refiner cost points? Action errors of one trained DRDT3 under several reverse-chain samplers.
 
-Every trained DRDT3 of the study acts worse through its refiner than with its coarse actions alone (the
-study's "refiner bypassed" column). This script takes finished study models and measures, on the study's
+Trained DRDT3s of the study act no better through their refiner than with their coarse actions alone (the
+study's "refiner bypassed" column and its paired "Does the refiner help?" table). This script takes finished
+study models and measures, on the study's
 fixed dataset windows (:func:`common.fixed_windows`, actions in [-1, 1] units), the MSE against the
 dataset action of:
 
@@ -17,7 +18,8 @@ plus the per-step noise-prediction error (the diffusion loss at each i, on the s
 and the least-squares slope of each sampler's action on the coarse one.
 
 ``--headroom`` adds what the refiner could have learnt: the dataset's episodes are split in two halves; an MLP
-probe (2 hidden layers of 256, Adam, early-stopped on a tenth of its windows) fits the dataset action from the
+probe (2 hidden layers of 256, Adam, early-stopped on a tenth of its windows; windows drawn as the model trained:
+its ``window_sampling``, newest steps without repeats) fits the dataset action from the
 coarse action alone, and another from the coarse action and the normalised state, on windows of one half; both
 are scored, next to the coarse and refined actions, on windows of the other half (the trained model saw every
 episode, the probes only theirs). A probe below the coarse MSE is information the refiner's condition carries
@@ -64,13 +66,23 @@ def ddim_chain(refiner, condition, a_start, first: int | None = None):
     return a.clamp(-1.0, 1.0)
 
 
+def one_shot_x0(refiner, condition):
+    """The refiner's estimate of a^0 at the first reverse step from a^N = 0: -sqrt(1/abar_N - 1) eps(0, N, c),
+    clipped to [-1, 1] as the sampler clips it."""
+    import torch as th
+
+    n, N = condition.shape[0], refiner.n_steps
+    eps = refiner.model(condition.new_zeros(n, refiner.act_dim), th.full((n,), N, dtype=th.long), condition)
+    return (-refiner.sqrt_recipm1_alphas_cumprod[N - 1] * eps).clamp(-1.0, 1.0)
+
+
 def probe(model, n: int, k: int, seed: int) -> dict:
     import torch as th
 
     policy = model.policy
     refiner = policy.refiner
     if refiner is None:
-        raise SystemExit("this model has no refiner (a DT or DT3): nothing to probe")
+        raise ValueError("this model has no refiner (a DT or DT3): nothing to probe")
     g = th.Generator().manual_seed(seed)
     with th.inference_mode():
         states, actions, rtg, ts, mask = fixed_windows(model, n)
@@ -78,9 +90,7 @@ def probe(model, n: int, k: int, seed: int) -> dict:
         target = actions[:, -1]
         N = refiner.n_steps
         zeros = th.zeros_like(target)
-        i_first = th.full((n,), N, dtype=th.long)
-        eps0 = refiner.model(zeros, i_first, condition)
-        x0_first = (-refiner.sqrt_recipm1_alphas_cumprod[N - 1] * eps0).clamp(-1.0, 1.0)
+        x0_first = one_shot_x0(refiner, condition)
         samples = th.stack([refiner.sample(condition, generator=g) for _ in range(k)])
         actions_by = {
             "coarse": coarse,
@@ -121,13 +131,15 @@ def split_windows(model, n_train: int, n_eval: int, seed: int):
     ``(states, actions, rtg, timesteps, mask)`` as :meth:`SeqPolicy.batch_to_tensors` gives them."""
     buffer = model.setup_dataset()
     rng = np.random.default_rng(seed)
+    align = getattr(model, "window_sampling", "start")  # (the windows the model trained on)
     ends = buffer._step_episode_end  # (N,) the exclusive end of each step's episode: an episode id
     episodes = np.unique(ends)
     train_eps = rng.permutation(episodes)[: len(episodes) // 2]
     in_train = np.isin(ends, train_eps)
     out = []
     for steps, n in ((np.flatnonzero(in_train), n_train), (np.flatnonzero(~in_train), n_eval)):
-        batch = buffer.sample(n, model.context_len, rng=_Draws(rng.choice(steps, size=n)))
+        drawn = rng.choice(steps, size=n, replace=n > len(steps))  # (no step twice where the half has enough)
+        batch = buffer.sample(n, model.context_len, rng=_Draws(drawn), align=align)
         out.append(model.policy.batch_to_tensors(batch))
     return out
 
@@ -150,7 +162,7 @@ def fit_probe(x, y, steps: int, seed: int):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if step % 100 == 99:
+        if step % 100 == 99 or step == steps - 1:
             with th.no_grad():
                 val = float((net(xv) - yv).square().mean())
             if val < best:
@@ -164,7 +176,8 @@ def headroom(model, n_train: int, n_eval: int, steps: int, seed: int) -> dict:
     import torch as th
 
     policy = model.policy
-    (train, evaluation) = split_windows(model, n_train, n_eval, seed)
+    policy.set_training_mode(False)
+    train, evaluation = split_windows(model, n_train, n_eval, seed)
 
     def features(tensors):
         with th.inference_mode():
@@ -206,8 +219,11 @@ def main(argv: list[str] | None = None) -> None:
     results = []
     for folder in map(Path, args.runs):
         algo, dataset, seed = folder.name.split("__")
-        cls = sb3_drdt3.DT3 if algo.startswith("dt3") else sb3_drdt3.DRDT3
+        cls = sb3_drdt3.DT3 if algo.startswith("dt3") else sb3_drdt3.DT if algo.split("_")[0] == "dt" else sb3_drdt3.DRDT3
         model = cls.load(folder / "model.zip", dataset=DATASETS[dataset], device="cpu", compile=False)
+        if model.policy.refiner is None:
+            print(f"{folder.name}: no refiner (a DT or DT3), skipped", flush=True)
+            continue
         res = {"run": folder.name, "step": int(model.num_timesteps), **probe(model, args.n, args.k, args.seed)}
         print(f"{folder.name} (step {res['step']}): " + ", ".join(f"{k} {v:.4f}" for k, v in res["mse"].items())
               + f"; eps MSE per step {[round(x, 3) for x in res['eps_mse_per_step']]}", flush=True)

@@ -972,7 +972,9 @@ class DRDT3(BaseAlgorithm):
         kill during the save (``CheckpointCallback``, ``EvalCallback``'s ``best_model.zip``, rl-zoo's
         final save) never destroys the last good model. File objects are written directly.
         """
-        self._saved_by = type(self).__name__  # (`load` compares it with the class that loads the file)
+        # The class the file is a model of (`load` compares it with the class that loads the file): this class,
+        # or, for a model another of the three classes loaded, the class that file named.
+        self.__dict__.setdefault("_saved_by", type(self).__name__)
         if isinstance(path, (str, os.PathLike)):
             with atomic_target(path) as tmp:
                 super().save(tmp, exclude=exclude, include=include)
@@ -1063,14 +1065,17 @@ class DRDT3(BaseAlgorithm):
         finally:
             _LOADING.reset(token)
         saved_by = model.__dict__.pop("_saved_by", None)  # (older zips do not say)
-        if isinstance(saved_by, str) and saved_by != cls.__name__:
+        names = {"DRDT3", "DT3", "DT"}  # (one policy, so each one's load reads the others' files; a user's subclass
+        # loading its base class's file is the subclass's business)
+        if cls in (DRDT3, DT3, DT) and saved_by in names and saved_by != cls.__name__:
             where = repr(str(path)) if isinstance(path, (str, os.PathLike)) else "The file object"
             warnings.warn(
                 f"{where} holds a {saved_by} model, loaded here as a {cls.__name__}: it acts and trains as the saved "
-                f"{saved_by} does (its network and options come from the file), but isinstance checks and the class "
-                f"it saves as are {cls.__name__}'s. Load it with {saved_by}.load(path) to keep its class.",
+                f"{saved_by} does (its network and options come from the file), but it is a {cls.__name__} instance. "
+                f"Load it with {saved_by}.load(path) to keep its class.",
                 UserWarning, stacklevel=2,
             )
+            model._saved_by = saved_by  # (saved again, the file still names the class of its network)
         if seed is not None:
             model._rng = np.random.default_rng(seed)
         if target is not _UNSET:

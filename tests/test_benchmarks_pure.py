@@ -412,29 +412,57 @@ def test_refiner_pairs_are_paired_over_runs_per_dataset_and_together(study):
     assert study.t95(19) == pytest.approx(2.13) and study.t95(1) == pytest.approx(12.71)  # 19 rounds down to 15 df
 
 
-def test_ddim_chain_returns_the_point_an_oracle_denoiser_knows():
-    """benchmarks/refiner_samplers.py: with the exact noise predictor of a point mass at a0 (eps = (a - sqrt(abar) a0)
-    / sqrt(1 - abar)), the deterministic DDIM chain lands on a0 from any start, and the one-shot estimate at the first
-    step of the probe's chain is a0 too."""
+def test_ddim_chain_and_one_shot_estimate_follow_the_ddim_formulas():
+    """benchmarks/refiner_samplers.py: ddim_chain against the eta = 0 DDIM update written out here in float64 (the VP
+    schedule recomputed from its formula; a^0 clipped to [-1, 1] and eps re-derived from the clipped a^0), for a
+    random noise predictor large enough that many a^0 are clipped; the one-shot a^0 at the first step from a^N = 0
+    likewise. With the exact noise predictor of a point mass at a0, the chain lands on a0 from any start."""
     import torch as th
 
     from sb3_drdt3.nn import DiffusionRefiner
 
     samplers = load_script("refiner_samplers")
-    refiner = DiffusionRefiner(3, n_steps=5)
-    a0 = th.tensor([[0.3, -0.7, 0.9], [-0.2, 0.0, 0.5]])
+    N, A, C, B = 5, 3, 4, 64
+    refiner = DiffusionRefiner(A, n_steps=N, cond_dim=C)
+    th.manual_seed(0)
+    net = th.nn.Sequential(th.nn.Linear(A + 1 + C, 32), th.nn.Tanh(), th.nn.Linear(32, A))
+    with th.no_grad():
+        net[2].weight.mul_(6.0)
 
-    class Oracle(th.nn.Module):
+    class RandomEps(th.nn.Module):
         def forward(self, a, i, cond):
-            abar = refiner.alphas_cumprod[i - 1, None]
-            return (a - abar.sqrt() * a0) / (1 - abar).sqrt()
+            return net(th.cat((a, i[:, None].float() / N, cond), dim=-1))
 
-    refiner.model = Oracle()
-    for start in (th.zeros_like(a0), th.full_like(a0, 2.5)):
-        th.testing.assert_close(samplers.ddim_chain(refiner, a0, start), a0, rtol=0, atol=1e-5)
-    # a wrong denoiser (always eps = 0) does not: the chain only rescales its start
-    refiner.model = type("Zero", (th.nn.Module,), {"forward": lambda self, a, i, c: th.zeros_like(a)})()
-    assert not th.allclose(samplers.ddim_chain(refiner, a0, th.full_like(a0, 0.5)), a0, atol=0.1)
+    refiner.model = RandomEps()
+    cond, start = th.randn(B, C), th.randn(B, A)
+    i = np.arange(1, N + 1)
+    abar = np.cumprod(np.exp(-0.1 / N - 0.5 * (10.0 - 0.1) * (2 * i - 1) / N**2))  # alpha_i = 1 - beta_i
+    a, clipped = start.double().numpy(), 0
+    with th.no_grad():
+        for idx in reversed(range(N)):
+            eps = refiner.model(th.as_tensor(a, dtype=th.float32), th.full((B,), idx + 1), cond).double().numpy()
+            a0 = (a - np.sqrt(1 - abar[idx]) * eps) / np.sqrt(abar[idx])
+            clipped += int((np.abs(a0) > 1).sum())
+            a0 = np.clip(a0, -1, 1)
+            eps = (a - np.sqrt(abar[idx]) * a0) / np.sqrt(1 - abar[idx])
+            prev = abar[idx - 1] if idx else 1.0
+            a = np.sqrt(prev) * a0 + np.sqrt(1 - prev) * eps
+        assert clipped > B  # (the clipping branch is exercised)
+        np.testing.assert_allclose(samplers.ddim_chain(refiner, cond, start).numpy(), np.clip(a, -1, 1), atol=1e-4)
+        eps_first = refiner.model(th.zeros(B, A), th.full((B,), N), cond).double().numpy()
+        np.testing.assert_allclose(samplers.one_shot_x0(refiner, cond).numpy(),
+                                   np.clip(-np.sqrt(1 / abar[-1] - 1) * eps_first, -1, 1), atol=1e-5)
+
+        a_point = th.tensor([[0.3, -0.7, 0.9], [-0.2, 0.0, 0.5]])
+
+        class Oracle(th.nn.Module):
+            def forward(self, a, i, cond):
+                ab = refiner.alphas_cumprod[i - 1, None]
+                return (a - ab.sqrt() * a_point) / (1 - ab).sqrt()
+
+        refiner.model = Oracle()
+        for begin in (th.zeros_like(a_point), th.full_like(a_point, 2.5)):
+            th.testing.assert_close(samplers.ddim_chain(refiner, cond[:2], begin), a_point, rtol=0, atol=1e-5)
 
 
 def test_refiner_headroom_windows_come_from_two_disjoint_halves_of_the_episodes():

@@ -148,9 +148,18 @@ def test_a_file_loaded_by_another_of_the_three_classes_warns_naming_the_class_th
             loaded = cls.load(tmp_path / path)
         assert type(loaded) is cls
     np.testing.assert_array_equal(actions(loaded), actions(model))  # (DT.load of the DRDT3 file acts as DRDT3)
+    loaded.save(tmp_path / "again")  # saved again, the file still names the class of its network
+    with pytest.warns(UserWarning, match=r"holds a DRDT3 model, loaded here as a DT\b"):
+        DT.load(tmp_path / "again")
+
+    class MyDRDT3(DRDT3):  # a user's subclass reads its base class's files (and they its files) without a word
+        pass
+
+    MyDRDT3.load(tmp_path / "again").save(tmp_path / "mine")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert type(DT.load(tmp_path / "dt")) is DT and type(DRDT3.load(tmp_path / "drdt3")) is DRDT3
+        assert type(DRDT3.load(tmp_path / "again")) is DRDT3 and type(DRDT3.load(tmp_path / "mine")) is DRDT3
         with zipfile.ZipFile(tmp_path / "dt.zip") as archive:
             members = {name: archive.read(name) for name in archive.namelist()}
         data = json.loads(members["data"])
