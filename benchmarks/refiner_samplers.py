@@ -23,7 +23,10 @@ its ``window_sampling``, newest steps without repeats) fits the dataset action f
 coarse action alone, and another from the coarse action and the normalised state, on windows of one half; both
 are scored, next to the coarse and refined actions, on windows of the other half (the trained model saw every
 episode, the probes only theirs). A probe below the coarse MSE is information the refiner's condition carries
-and the coarse head leaves unused.
+and the coarse head leaves unused. ``--act EPISODES`` then asks whether that information is worth points: the
+model acts on fresh episodes (the study's final evaluation: seeds 20000 + i, the run's target return) with its
+coarse action alone and with the (coarse, state) probe's action in the refiner's place (the refined score of the
+same episodes is the study's ``final_eval``).
 
 Usage (finished run folders of ``study.py``; read only)::
 
@@ -194,11 +197,47 @@ def headroom(model, n_train: int, n_eval: int, steps: int, seed: int) -> dict:
     out = {"n_train": n_train, "n_eval": n_eval, "mse": {
         "coarse": float((coarse_e - target_e).square().mean()),
         "ddpm_mean": float((refined - target_e).square().mean())}}
+    nets = {}
     for name, xt, xe in (("probe_coarse", coarse_t, coarse_e), ("probe_coarse_state", with_state_t, with_state_e)):
-        net = fit_probe(xt.clone(), target_t.clone(), steps, seed)
+        nets[name] = net = fit_probe(xt.clone(), target_t.clone(), steps, seed)
         with th.no_grad():
             out["mse"][name] = float((net(xe).clamp(-1, 1) - target_e).square().mean())
-    return out
+    return out, nets
+
+
+def act_scores(model, probe_net, episodes: int) -> dict:
+    """Normalised mean return on the study's fresh final-evaluation episodes with the coarse action alone
+    (``coarse``) and with ``probe_net`` of (coarse action, normalised state) in the refiner's place (``probe``)."""
+    from unittest import mock
+
+    import torch as th
+    from common import make_eval_env, normalise
+    from study import FINAL_SEED
+
+    import sb3_drdt3.policies
+    from sb3_drdt3.evaluation import evaluate
+
+    policy = model.policy
+
+    def probe_act(states, actions, returns_to_go, timesteps, mask, deterministic=False):
+        coarse = policy.coarse_actions(states, actions, returns_to_go, timesteps, mask, last_only=True)
+        features = th.cat((coarse, policy.normalize_states(states[:, -1]).to(coarse.dtype)), dim=-1)
+        return probe_net(features).clamp(-1.0, 1.0)
+
+    def score() -> float:
+        env = make_eval_env(min(episodes, 10), FINAL_SEED)
+        return float(normalise(evaluate(model, env, episodes, target_returns=[model.target_return])[0].returns).mean())
+
+    refiner, policy.refiner = policy.refiner, None
+    try:
+        coarse = score()
+        # (the eager fast path computes DRDT3's own action from prepared weights: off, so that `act` is what acts)
+        with mock.patch.object(sb3_drdt3.policies, "fast_actor", lambda p: None), \
+                mock.patch.object(policy, "act", probe_act):
+            probe = score()
+    finally:
+        policy.refiner = refiner
+    return {"episodes": episodes, "eval_seed": FINAL_SEED, "coarse": coarse, "probe_coarse_state": probe}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -213,6 +252,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--headroom", action="store_true", help="also fit the probes on held-out episodes (see above)")
     parser.add_argument("--probe-steps", type=int, default=3000, help="Adam steps of each --headroom probe")
+    parser.add_argument("--act", type=int, metavar="EPISODES",
+                        help="with --headroom: score the coarse action and the (coarse, state) probe on fresh episodes")
     parser.add_argument("--out", type=Path, help="write the results here as JSON")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
@@ -228,9 +269,13 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{folder.name} (step {res['step']}): " + ", ".join(f"{k} {v:.4f}" for k, v in res["mse"].items())
               + f"; eps MSE per step {[round(x, 3) for x in res['eps_mse_per_step']]}", flush=True)
         if args.headroom:
-            res["headroom"] = headroom(model, 8 * args.n, args.n, args.probe_steps, args.seed)
+            res["headroom"], nets = headroom(model, 8 * args.n, args.n, args.probe_steps, args.seed)
             print("  held-out episodes: " + ", ".join(f"{k} {v:.4f}" for k, v in res["headroom"]["mse"].items()),
                   flush=True)
+            if args.act:
+                res["acting"] = act_scores(model, nets["probe_coarse_state"], args.act)
+                print("  acting on fresh episodes: " + ", ".join(f"{k} {v:.1f}" for k, v in res["acting"].items()
+                                                                if k in ("coarse", "probe_coarse_state")), flush=True)
         results.append(res)
     names = list(results[0]["mse"])
     print("\n| run | step | " + " | ".join(names) + " |\n|---|---|" + "---|" * len(names))
@@ -241,6 +286,10 @@ def main(argv: list[str] | None = None) -> None:
         print("\nheld-out episodes:\n\n| run | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
         for r in results:
             print(f"| {r['run']} | " + " | ".join(f"{r['headroom']['mse'][k]:.4f}" for k in names) + " |")
+    if args.act:
+        print(f"\nacting on {args.act} fresh episodes (normalised):\n\n| run | coarse | probe_coarse_state |\n|---|---|---|")
+        for r in results:
+            print(f"| {r['run']} | {r['acting']['coarse']:.1f} | {r['acting']['probe_coarse_state']:.1f} |")
     if args.out:
         args.out.write_text(json.dumps({"n": args.n, "k": args.k, "seed": args.seed, "results": results}, indent=1))
 
