@@ -13,8 +13,9 @@ import argparse
 
 import numpy as np
 
-from sb3_drdt3 import DRDT3
+from sb3_drdt3 import DRDT3, DT, DT3
 from sb3_drdt3.evaluation import evaluate
+from sb3_drdt3.serialization import read_model_zip
 
 
 def main(argv: list[str] | None = None) -> list:
@@ -31,7 +32,9 @@ def main(argv: list[str] | None = None) -> list:
         args.steps, args.episodes = 5000, 10
 
     if args.model:
-        model = DRDT3.load(args.model)
+        # (the class that saved it: the zip records it; DRDT3.load would read a DT file too, with a warning)
+        saved = read_model_zip(args.model)[1].get("_saved_by")
+        model = {"DT": DT, "DT3": DT3}.get(saved, DRDT3).load(args.model)
         low, high = 0.0, 1000.0
     else:
         from sb3_drdt3.data import load_trajectories

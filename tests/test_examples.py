@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
+import gymnasium as gym
 import minari
 import numpy as np
 import pytest
@@ -88,6 +89,28 @@ def test_evaluate_target_returns_example(minari_tmp, tmp_path):
     from sb3_drdt3.quickstart import EXAMPLES_DATASET
 
     assert set(minari.list_local_datasets()) == {EXAMPLES_DATASET}
+
+
+def test_evaluate_target_returns_example_loads_a_dt_file_as_a_dt(tmp_path):
+    """--model with a DT zip: loaded by the class that saved it (no class warning), and evaluated."""
+    import warnings
+
+    from toys import ToyEnv, toy_episodes
+
+    from sb3_drdt3 import DT
+
+    dt = DT("MlpSeqPolicy", ToyEnv(), dataset=toy_episodes(), batch_size=8, context_len=3, seed=0,
+            policy_kwargs={"embed_dim": 16, "n_heads": 1})
+    dt.learn(2, log_interval=None)
+    dt.save(tmp_path / "dt")
+    if "ToyEnvForExamples-v0" not in gym.registry:
+        gym.register("ToyEnvForExamples-v0", entry_point=ToyEnv)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*loaded here as a")
+        results = load_example("evaluate_target_returns").main(
+            ["--model", str(tmp_path / "dt.zip"), "--env", "ToyEnvForExamples-v0", "--episodes", "1", "--targets", "5",
+             "--plot", str(tmp_path / "t.png")])
+    assert [r.target_return for r in results] == [5]
 
 
 def test_ablations_example(minari_tmp):
