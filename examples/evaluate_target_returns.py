@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> list:
     if args.model:
         # (the class that saved it: the zip records it; DRDT3.load would read a DT file too, with a warning)
         saved = read_model_zip(args.model)[1].get("_saved_by")
-        model = {"DT": DT, "DT3": DT3}.get(saved, DRDT3).load(args.model)
+        model = {"DT": DT, "DT3": DT3}.get(saved if isinstance(saved, str) else "", DRDT3).load(args.model)
         low, high = 0.0, 1000.0
     else:
         from sb3_drdt3.data import load_trajectories

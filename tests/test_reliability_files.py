@@ -169,6 +169,12 @@ def test_a_file_loaded_by_another_of_the_three_classes_warns_naming_the_class_th
             for name, content in members.items():
                 archive.writestr(name, content)
         assert type(DRDT3.load(tmp_path / "old.zip")) is DRDT3
+        for odd in (["DT"], {"a": 1}, 5, None):  # (a crafted entry that is not a class name is ignored)
+            members["data"] = json.dumps({**data, "_saved_by": odd}).encode()
+            with zipfile.ZipFile(tmp_path / "odd.zip", "w") as archive:
+                for name, content in members.items():
+                    archive.writestr(name, content)
+            assert type(DT.load(tmp_path / "odd.zip")) is DT
 
 
 def test_a_crafted_pickle_is_refused_naming_the_type_and_runs_nothing(model, tmp_path):
