@@ -49,15 +49,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import DATASETS, fixed_windows  # noqa: E402
 
 
-def ddim_chain(refiner, condition, a_start, first: int | None = None):
-    """Deterministic DDIM (eta = 0) from ``a_start`` at step ``first`` (default N) down to a^0."""
+def ddim_chain(refiner, condition, a_start):
+    """Deterministic DDIM (eta = 0) from ``a_start`` at step N down to a^0."""
     import torch as th
 
-    N = refiner.n_steps
-    first = N if first is None else first
     abar = refiner.alphas_cumprod
     a = a_start
-    for idx in reversed(range(first)):
+    for idx in reversed(range(refiner.n_steps)):
         i = th.full((a.shape[0],), idx + 1, dtype=th.long)
         eps = refiner.model(a, i, condition)
         a0 = (a - (1 - abar[idx]).sqrt() * eps) / abar[idx].sqrt()

@@ -1065,9 +1065,9 @@ class DRDT3(BaseAlgorithm):
         finally:
             _LOADING.reset(token)
         saved_by = model.__dict__.pop("_saved_by", None)  # (older zips do not say)
-        names = {"DRDT3", "DT3", "DT"}  # (one policy, so each one's load reads the others' files; a user's subclass
-        # loading its base class's file is the subclass's business)
-        if cls in (DRDT3, DT3, DT) and isinstance(saved_by, str) and saved_by in names and saved_by != cls.__name__:
+        ours = (DRDT3, DT3, DT)  # (one policy, so each one's load reads the others' files; a user's subclass loading
+        # its base class's file is the subclass's business; a list `in`, as a crafted entry may be unhashable)
+        if cls in ours and saved_by in [c.__name__ for c in ours] and saved_by != cls.__name__:
             where = repr(str(path)) if isinstance(path, (str, os.PathLike)) else "The file object"
             warnings.warn(
                 f"{where} holds a {saved_by} model, loaded here as a {cls.__name__}: it acts and trains as the saved "
