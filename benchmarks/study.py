@@ -204,6 +204,9 @@ GRIDS: dict[str, dict] = {
         *[("dt_end", _HMR, s) for s in (0, 1, 2)],
         # session 18: the two best medium-replay settings combined, seed 0 first (an exploratory run)
         *[("drdt3_end_state", _HMR, s) for s in (0, 1, 2)],
+        # session 20: its 4th seed, so that all four of DT's medium-replay seeds are paired (as drdt3_end's are):
+        # at 3 seeds it ended 9.1 +- 3.8 above DT at the last checkpoint, against the goal's +10
+        ("drdt3_end_state", _HMR, 3),
     ]),
     # session 17: the end-aligned windows on hopper-medium, against DT on the same build of the data. The seeded
     # hopper-medium rollouts come out different on the AMD CPUs (normalised mean 47.5 against the Intel build's
