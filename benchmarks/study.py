@@ -38,6 +38,7 @@ or directly in the checkout::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import fcntl
 import json
 import os
@@ -329,11 +330,8 @@ def run_ours(spec: dict) -> dict:
         # The paper's Algorithm 2 samples the reverse chain; the curve uses its deterministic mean path.
         record["stochastic_returns"] = _evaluate(model, spec, spec["target_return"], deterministic=False)
         # The same trained model acting with its coarse actions (refiner bypassed): does the refiner help?
-        refiner, model.policy.refiner = model.policy.refiner, None
-        try:
+        with refiner_bypassed(model):
             record["coarse_only_returns"] = _evaluate(model, spec, spec["target_return"])
-        finally:
-            model.policy.refiner = refiner
     record["final_eval"] = final_evaluation(model, spec)
     best = spec["target_return"] / spec["eta"]  # the dataset's best episode return
     record["conditioning"] = conditioning_diagnostics(model, shift=0.5 * best)  # does it use the asked return?
@@ -343,14 +341,27 @@ def run_ours(spec: dict) -> dict:
     return record
 
 
+@contextlib.contextmanager
+def refiner_bypassed(model):
+    """Within the block ``model`` acts with its coarse actions alone (its refiner detached, put back after)."""
+    refiner, model.policy.refiner = model.policy.refiner, None
+    try:
+        yield model
+    finally:
+        model.policy.refiner = refiner
+
+
 def final_evaluation(model, spec: dict) -> dict:
     """The final model on :data:`FINAL_EPISODES` fresh episodes at the run's target (10 envs seeded
-    :data:`FINAL_SEED` + i at their first reset, then 10 consecutive episodes each): ``returns``, and with a refiner ``stochastic_returns`` (the paper's sampler) too; the
-    normalised means are added by :func:`normalise_final_eval`."""
+    :data:`FINAL_SEED` + i at their first reset, then 10 consecutive episodes each): ``returns``, and with a
+    refiner ``stochastic_returns`` (the paper's sampler) and ``coarse_only_returns`` (the refiner bypassed) too,
+    on the same episodes; the normalised means are added by :func:`normalise_final_eval`."""
     fresh = {**spec, "eval_episodes": FINAL_EPISODES, "eval_seed": FINAL_SEED}
     out = {"episodes": FINAL_EPISODES, "eval_seed": FINAL_SEED, "returns": _evaluate(model, fresh, spec["target_return"])}
     if model.policy.refiner is not None:
         out["stochastic_returns"] = _evaluate(model, fresh, spec["target_return"], deterministic=False)
+        with refiner_bypassed(model):
+            out["coarse_only_returns"] = _evaluate(model, fresh, spec["target_return"])
     return out
 
 
@@ -359,8 +370,9 @@ def normalise_final_eval(final: dict) -> dict:
     and ``normalized_se``: the standard error of that mean from its episodes' spread (the evaluation's own error)."""
     scores = normalise(final["returns"])
     final.update(normalized_mean=float(scores.mean()), normalized_se=float(scores.std(ddof=1) / np.sqrt(len(scores))))
-    if "stochastic_returns" in final:
-        final["stochastic_normalized_mean"] = float(normalise(final["stochastic_returns"]).mean())
+    for key in ("stochastic", "coarse_only"):
+        if f"{key}_returns" in final:
+            final[f"{key}_normalized_mean"] = float(normalise(final[f"{key}_returns"]).mean())
     return final
 
 
@@ -872,11 +884,14 @@ def _final_eval_section(sel: list[dict], datasets: list[str], algos: list[str]) 
              + (", ".join(missing) if missing else "none") + "; so the seeds can differ from the tables above.", "",
              "| algorithm | " + " | ".join(datasets) + " |", "|---|" + "---|" * len(datasets)]
     for algo in [a for a in algos if any(r["algo"] == a for r in final)]:
-        rows = [("", final_score)]
-        if any("stochastic_normalized_mean" in r["final_eval"] for r in final if r["algo"] == algo):
-            rows.append((", stochastic sampler", lambda r: r["final_eval"]["stochastic_normalized_mean"]))
-        for suffix, value in rows:
-            cells = [_fmt([value(r) for r in _per_seed(final, algo, ds)]) for ds in datasets]
+        rows = [("", final_score, final)]
+        for key, suffix in (("stochastic", ", stochastic sampler"), ("coarse_only", ", refiner bypassed")):
+            with_key = [r for r in final if r["algo"] == algo and f"{key}_normalized_mean" in r["final_eval"]]
+            if with_key:
+                # only the runs that have it (the bypass on fresh episodes is recorded from session 20 on)
+                rows.append((suffix, lambda r, k=key: r["final_eval"].get(f"{k}_normalized_mean"), with_key))
+        for suffix, value, have in rows:
+            cells = [_fmt([value(r) for r in _per_seed(have, algo, ds)]) for ds in datasets]
             lines.append(f"| {LABELS.get(algo, algo)}{suffix} | " + " | ".join(cells) + " |")
     lines += ["", f"| gap ({FINAL_EPISODES} episodes) | dataset | seeds (both) | gap ± SE | evaluation's part of the SE |",
               "|---|---|---|---|---|"]

@@ -301,12 +301,14 @@ def test_final_eval_normalised_mean_and_its_standard_error(study):
 
 def test_final_evaluation_asks_for_100_fresh_episodes_at_the_runs_target(study):
     """100 episodes on reset seeds from 20000 (not the curve's 10000) at the run's own target; the stochastic
-    sampler too, only where the model has a refiner."""
+    sampler and the refiner bypassed too (the same episodes), only where the model has a refiner, which is put
+    back afterwards."""
     calls = []
 
     def fake_evaluate(model, spec, target, deterministic=True):
-        calls.append((spec["eval_episodes"], spec["eval_seed"], target, deterministic))
-        return [1.0] * spec["eval_episodes"]
+        refined = model.policy.refiner is not None
+        calls.append((spec["eval_episodes"], spec["eval_seed"], target, deterministic, refined))
+        return [1000.0 if refined else 2000.0] * spec["eval_episodes"]
 
     spec = {"eval_episodes": 10, "eval_seed": 10_000, "target_return": 3611.0}
     with mock.patch.object(study, "_evaluate", fake_evaluate):
@@ -315,9 +317,25 @@ def test_final_evaluation_asks_for_100_fresh_episodes_at_the_runs_target(study):
             model.policy.refiner = refiner
             out = study.final_evaluation(model, spec)
             assert out["episodes"] == 100 and len(out["returns"]) == 100
-            assert ("stochastic_returns" in out) is (refiner is not None)
-    assert calls == [(100, 20_000, 3611.0, True), (100, 20_000, 3611.0, True), (100, 20_000, 3611.0, False)]
+            assert ("stochastic_returns" in out) is ("coarse_only_returns" in out) is (refiner is not None)
+            assert model.policy.refiner is refiner
+    assert out["coarse_only_returns"] == [2000.0] * 100 and out["returns"] == [1000.0] * 100
+    assert calls == [(100, 20_000, 3611.0, True, False), (100, 20_000, 3611.0, True, True),
+                     (100, 20_000, 3611.0, False, True), (100, 20_000, 3611.0, True, False)]
     assert spec["eval_episodes"] == 10  # the run's own spec is left as it was
+    final = study.normalise_final_eval(out)
+    d4rl = lambda r: 100.0 * (r - HOPPER_RANDOM) / (HOPPER_EXPERT - HOPPER_RANDOM)  # noqa: E731
+    assert final["coarse_only_normalized_mean"] == pytest.approx(d4rl(2000.0))
+    assert final["normalized_mean"] == pytest.approx(d4rl(1000.0))
+
+
+def test_refiner_bypassed_puts_the_refiner_back_after_an_error(study):
+    model = mock.Mock()
+    model.policy.refiner = refiner = object()
+    with pytest.raises(RuntimeError), study.refiner_bypassed(model):
+        assert model.policy.refiner is None
+        raise RuntimeError("an evaluation failed")
+    assert model.policy.refiner is refiner
 
 
 @pytest.fixture(scope="module")
@@ -494,3 +512,21 @@ def test_refiner_headroom_probe_fits_a_nonlinear_function():
     net = samplers.fit_probe(x, x.square(), steps=1500, seed=0)
     with th.no_grad():
         assert float((net(x) - x.square()).square().mean()) < 0.05 * 4 / 45
+
+
+def test_final_eval_table_rows_for_the_bypass_cover_only_the_runs_that_have_it(study):
+    """The fresh-episode table's "refiner bypassed" row averages the runs that recorded it (session 20 on), not
+    the refined scores of those that did not."""
+    def run(seed, refined, bypassed=None):
+        final = {"normalized_mean": refined, "normalized_se": 1.0, "stochastic_normalized_mean": refined + 1}
+        if bypassed is not None:
+            final["coarse_only_normalized_mean"] = bypassed
+        return {"algo": "drdt3", "dataset": "hopper-medium", "seed": seed, "eval_seed": 10_000,
+                "curve": [{"returns": [1000.0, 2000.0]}], "final_eval": final}
+
+    lines = study._final_eval_section([run(0, 40.0), run(1, 50.0, 70.0), run(2, 60.0, 90.0)], ["hopper-medium"],
+                                      ["drdt3"])
+    rows = {line.split(" | ")[0]: line for line in lines if line.startswith("| DRDT3")}
+    assert "50.0 ± 8.2 (3 seeds)" in rows["| DRDT3 (paper recipe)"]
+    assert "80.0 ± 10.0 (2 seeds)" in rows["| DRDT3 (paper recipe), refiner bypassed"]
+    assert "51.0 ± 8.2 (3 seeds)" in rows["| DRDT3 (paper recipe), stochastic sampler"]
