@@ -405,17 +405,29 @@ def _final_model(rec: dict, grid: str):
 
 def backfill_final_eval(path: Path, grid: str) -> None:
     """Add ``final_eval`` (:func:`final_evaluation`) to the grid's finished sb3_drdt3 runs that lack it, from the
-    final model their run folder still holds (runs that finished before the final evaluation existed)."""
+    final model their run folder still holds (runs that finished before the final evaluation existed); where a
+    DRDT3 run has it without the refiner bypassed (before session 20), add that part alone, on the same episodes."""
     import torch as th
 
     th.set_num_threads(1)
     for rec in load_runs(path):
-        if "final_eval" in rec or (model := _final_model(rec, grid)) is None:
+        final = rec.get("final_eval")
+        if final is not None and ("coarse_only_returns" in final or VARIANTS.get(rec["algo"], ("",))[0] != "DRDT3"):
             continue
-        rec["final_eval"] = normalise_final_eval(final_evaluation(model, rec))
+        if (model := _final_model(rec, grid)) is None:
+            continue
+        if final is None:
+            rec["final_eval"] = normalise_final_eval(final_evaluation(model, rec))
+        else:
+            fresh = {**rec, "eval_episodes": final["episodes"], "eval_seed": final["eval_seed"]}
+            with refiner_bypassed(model):
+                final["coarse_only_returns"] = _evaluate(model, fresh, rec["target_return"])
+            normalise_final_eval(final)
         append_run(path, rec)
         print(f"{rec['algo']} {rec['dataset']} seed {rec['seed']}: last {rec['normalized_mean']:.1f} on "
-              f"{rec['eval_episodes']} episodes, {rec['final_eval']['normalized_mean']:.1f} on {FINAL_EPISODES}", flush=True)
+              f"{rec['eval_episodes']} episodes, {rec['final_eval']['normalized_mean']:.1f} on {FINAL_EPISODES}"
+              + (f" ({rec['final_eval']['coarse_only_normalized_mean']:.1f} with the refiner bypassed)"
+                 if "coarse_only_normalized_mean" in rec["final_eval"] else ""), flush=True)
 
 
 def backfill_conditioning(path: Path, grid: str) -> None:

@@ -530,3 +530,39 @@ def test_final_eval_table_rows_for_the_bypass_cover_only_the_runs_that_have_it(s
     assert "50.0 ± 8.2 (3 seeds)" in rows["| DRDT3 (paper recipe)"]
     assert "80.0 ± 10.0 (2 seeds)" in rows["| DRDT3 (paper recipe), refiner bypassed"]
     assert "51.0 ± 8.2 (3 seeds)" in rows["| DRDT3 (paper recipe), stochastic sampler"]
+
+
+def test_backfill_adds_the_bypass_to_earlier_final_evaluations_on_the_same_episodes(study, tmp_path):
+    """A DRDT3 run evaluated before session 20 gains ``coarse_only_returns`` alone (its refined returns kept), on
+    its own episodes; a DT run and a run that has it are not loaded; a run without a final evaluation gets all."""
+    final = lambda: {"episodes": 100, "eval_seed": 20_000, "returns": [1000.0] * 100}  # noqa: E731
+    base = {"dataset": "hopper-medium", "target_return": 3611.0, "normalized_mean": 30.0, "eval_episodes": 10,
+            "eval_seed": 10_000}
+    runs = [{**base, "algo": "drdt3", "seed": 0, "final_eval": final()},
+            {**base, "algo": "dt", "seed": 1, "final_eval": final()},
+            {**base, "algo": "drdt3", "seed": 2, "final_eval": {**final(), "coarse_only_returns": [5.0] * 100}},
+            {**base, "algo": "drdt3", "seed": 3}]
+    loaded, calls, saved = [], [], []
+
+    def fake_model(rec, grid):
+        loaded.append(rec["seed"])
+        model = mock.Mock()
+        model.policy.refiner = object()
+        return model
+
+    def fake_evaluate(model, spec, target, deterministic=True):
+        calls.append((spec["eval_episodes"], spec["eval_seed"], deterministic, model.policy.refiner is None))
+        return [2000.0 if model.policy.refiner is None else 1500.0] * spec["eval_episodes"]
+
+    with mock.patch.object(study, "load_runs", lambda path: runs), \
+            mock.patch.object(study, "_final_model", fake_model), \
+            mock.patch.object(study, "_evaluate", fake_evaluate), \
+            mock.patch.object(study, "append_run", lambda path, rec: saved.append(rec)):
+        study.backfill_final_eval(tmp_path / "scores.json", "main")
+    assert loaded == [0, 3] and [r["seed"] for r in saved] == [0, 3]
+    assert calls[0] == (100, 20_000, True, True)
+    assert saved[0]["final_eval"]["returns"] == [1000.0] * 100
+    assert saved[0]["final_eval"]["coarse_only_returns"] == [2000.0] * 100
+    assert "coarse_only_normalized_mean" in saved[0]["final_eval"]
+    assert {"returns", "stochastic_returns", "coarse_only_returns"} <= saved[1]["final_eval"].keys()
+    assert runs[2]["final_eval"]["coarse_only_returns"] == [5.0] * 100
