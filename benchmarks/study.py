@@ -113,6 +113,9 @@ VARIANTS: dict[str, tuple[str, dict, dict]] = {
     # the same ingredient given to DT (whose loss covers every window position, not only the newest): is the gain
     # DRDT3's, or the windows'?
     "dt_end": ("DT", {"window_sampling": "end"}, {}),
+    # and to DT3 (DRDT3's sequence model alone): is the end-aligned DRDT3's coarse head, which acts better than
+    # its refiner on medium-replay, DT3 with these windows, or DT3 trained beside the diffusion loss?
+    "dt3_end": ("DT3", {"window_sampling": "end"}, {}),
     # the two best measured DRDT3 settings on medium-replay together (end-aligned windows +8.4 over DT at 4 seeds,
     # the refiner that sees the state +5.7 at 3): do their gains add?
     "drdt3_end_state": ("DRDT3", {"window_sampling": "end"}, {"refiner_condition": "coarse_state"}),
@@ -133,6 +136,7 @@ LABELS = {
     "dt3_h4_fp32": "DT3, 4 heads, fp32 (the bf16 run's twin)",
     "drdt3_end": "DRDT3, end-aligned windows",
     "dt_end": "DT, end-aligned windows",
+    "dt3_end": "DT3, end-aligned windows",
     "drdt3_end_state": "DRDT3, end-aligned windows, refiner sees the state",
 }
 
@@ -208,6 +212,9 @@ GRIDS: dict[str, dict] = {
         # session 20: its 4th seed, so that all four of DT's medium-replay seeds are paired (as drdt3_end's are):
         # at 3 seeds it ended 9.1 +- 3.8 above DT at the last checkpoint, against the goal's +10
         ("drdt3_end_state", _HMR, 3),
+        # the end-aligned DRDT3s act better with their coarse action alone on medium-replay (35.1 and 41.5 at the
+        # last checkpoints, refined 33.9 and 32.3; DT 25.4): DT3 with the same windows, the control for that
+        ("dt3_end", _HMR, 0),
     ]),
     # session 17: the end-aligned windows on hopper-medium, against DT on the same build of the data. The seeded
     # hopper-medium rollouts come out different on the AMD CPUs (normalised mean 47.5 against the Intel build's
@@ -302,9 +309,7 @@ def run_ours(spec: dict) -> dict:
                 return True
             progress["train_s"] += time.perf_counter() - self.t0
             e0 = time.perf_counter()
-            returns = _evaluate(self.model, spec, spec["target_return"])
-            point = {"step": step, "returns": returns, "normalized_mean": float(normalise(returns).mean()),
-                     **window_diagnostics(self.model)}
+            point = curve_point(self.model, spec, step)
             progress["curve"].append(point)
             progress["eval_s"] += time.perf_counter() - e0
             self.model.save(ckpt)
@@ -349,6 +354,19 @@ def refiner_bypassed(model):
         yield model
     finally:
         model.policy.refiner = refiner
+
+
+def curve_point(model, spec: dict, step: int) -> dict:
+    """One checkpoint of the learning curve: the curve's episodes at the run's target (``returns``), the action
+    diagnostics on the fixed windows and, with a refiner, the same episodes with it bypassed
+    (``coarse_only_returns``, recorded from session 20 on), so that the coarse head's own curve exists."""
+    returns = _evaluate(model, spec, spec["target_return"])
+    point = {"step": step, "returns": returns, "normalized_mean": float(normalise(returns).mean())}
+    if model.policy.refiner is not None:
+        with refiner_bypassed(model):
+            bypassed = _evaluate(model, spec, spec["target_return"])
+        point.update(coarse_only_returns=bypassed, coarse_only_normalized_mean=float(normalise(bypassed).mean()))
+    return {**point, **window_diagnostics(model)}
 
 
 def final_evaluation(model, spec: dict) -> dict:

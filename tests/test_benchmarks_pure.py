@@ -566,3 +566,34 @@ def test_backfill_adds_the_bypass_to_earlier_final_evaluations_on_the_same_episo
     assert "coarse_only_normalized_mean" in saved[0]["final_eval"]
     assert {"returns", "stochastic_returns", "coarse_only_returns"} <= saved[1]["final_eval"].keys()
     assert runs[2]["final_eval"]["coarse_only_returns"] == [5.0] * 100
+
+
+def test_a_curve_point_records_the_refiner_bypassed_on_the_same_episodes(study):
+    """Each checkpoint of a DRDT3 run acts twice on the curve's episodes (refined, then the coarse action alone);
+    a model without a refiner once. The refiner is back in place for the diagnostics and the training after."""
+    calls, seen = [], []
+
+    def fake_evaluate(model, spec, target, deterministic=True):
+        calls.append((spec["eval_episodes"], spec["eval_seed"], target, deterministic, model.policy.refiner is None))
+        return [1000.0 if model.policy.refiner is not None else 2000.0] * spec["eval_episodes"]
+
+    def fake_diagnostics(model):
+        seen.append(model.policy.refiner)
+        return {"coarse_mse": 0.1}
+
+    spec = {"eval_episodes": 10, "eval_seed": 10_000, "target_return": 3611.0}
+    d4rl = lambda r: 100.0 * (r - HOPPER_RANDOM) / (HOPPER_EXPERT - HOPPER_RANDOM)  # noqa: E731
+    with mock.patch.object(study, "_evaluate", fake_evaluate), \
+            mock.patch.object(study, "window_diagnostics", fake_diagnostics):
+        for refiner in (None, object()):
+            model = mock.Mock()
+            model.policy.refiner = refiner
+            point = study.curve_point(model, spec, 2000)
+            assert point["step"] == 2000 and point["coarse_mse"] == 0.1 and model.policy.refiner is refiner
+            assert point["normalized_mean"] == pytest.approx(d4rl(1000.0 if refiner is not None else 2000.0))
+            assert ("coarse_only_returns" in point) is (refiner is not None)
+    assert point["coarse_only_returns"] == [2000.0] * 10
+    assert point["coarse_only_normalized_mean"] == pytest.approx(d4rl(2000.0))
+    assert seen == [None, refiner]
+    assert calls == [(10, 10_000, 3611.0, True, True), (10, 10_000, 3611.0, True, False),
+                     (10, 10_000, 3611.0, True, True)]  # (last: acting without a refiner)
