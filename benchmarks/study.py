@@ -583,6 +583,38 @@ def final_eval_gap(runs: list[dict], dataset: str, algos: tuple[str, str]) -> di
             "eval_se": eval_se}
 
 
+def _paired_gap(runs: list[dict], dataset: str, sides: tuple[tuple[str, object], tuple[str, object]]) -> dict:
+    """mean(value_0 of ``sides[0]``'s runs) - mean(value_1 of ``sides[1]``'s) over the seeds where both values
+    exist (``sides``: (algorithm, run -> score or None)): ``seeds``, ``gap``, ``means`` and ``se``, one standard
+    error from the seeds' spread, sqrt(s_0^2 / n + s_1^2 / n) (s: the sample std; NaN for one seed)."""
+    values = [{r["seed"]: v for r in _per_seed(runs, algo, dataset) if (v := value(r)) is not None}
+              for algo, value in sides]
+    seeds = sorted(set(values[0]) & set(values[1]))
+    if not seeds:
+        return {"seeds": [], "gap": float("nan"), "means": (float("nan"),) * 2, "se": float("nan")}
+    per = [np.array([v[s] for s in seeds]) for v in values]
+    se = float(np.sqrt(sum(np.var(x, ddof=1) / len(seeds) for x in per))) if len(seeds) > 1 else float("nan")
+    return {"seeds": seeds, "gap": float(per[0].mean() - per[1].mean()), "means": tuple(float(x.mean()) for x in per),
+            "se": se}
+
+
+def bypass_gaps(runs: list[dict], dataset: str, algo: str, ref: str = "dt") -> dict:
+    """``algo`` acting with its coarse action alone (the refiner bypassed) minus ``ref`` (acting as trained), and
+    ``algo`` refined minus ``ref`` over the same runs (those that have the bypass), at the last checkpoint (the
+    curve's episodes: ``last`` and ``last_refined``) and on the final model's fresh episodes (``fresh``,
+    ``fresh_refined``): :func:`_paired_gap` dicts."""
+    def final(key: str):
+        return lambda r: r.get("final_eval", {}).get(key)
+
+    out = {}
+    for name, bypassed, refined in (("last", lambda r: r.get("coarse_only_normalized_mean"), last_score),
+                                    ("fresh", final("coarse_only_normalized_mean"), final("normalized_mean"))):
+        out[name] = _paired_gap(runs, dataset, ((algo, bypassed), (ref, refined)))
+        only_with_bypass = lambda r, b=bypassed, v=refined: v(r) if b(r) is not None else None  # noqa: E731
+        out[f"{name}_refined"] = _paired_gap(runs, dataset, ((algo, only_with_bypass), (ref, refined)))
+    return out
+
+
 def second_half_trend(run: dict) -> tuple[float, float | None]:
     """Is the run still improving? The least-squares slope of its normalised score over the second half of
     its evaluations (the same half :func:`run_spread` reads: ``curve[len // 2:]``), in points per 10,000
@@ -827,6 +859,27 @@ def write_report(runs: list[dict], grid: str) -> None:
                              + (f"{np.mean(stoch):.1f}" if stoch else "—") + " | "
                              + (f"{np.mean(bypass):.1f}" if bypass else "—") + " | "
                              + " ".join(f"{v:.0f}" for v in curve) + " |")
+        lines.append("")
+    bypass_rows = [(algo, ds, bypass_gaps(sel, ds, algo)) for algo in ours for ds in datasets
+                   if any("coarse_only_normalized_mean" in r for r in _per_seed(sel, algo, ds))]
+    if bypass_rows and "dt" in algos:
+        lines += ["## Acting with the coarse action alone (the refiner bypassed) minus DT", "",
+                  "The same final models as trained, acting with DT3's coarse action alone, against DT as trained, "
+                  "over the seeds both have (± one standard error from the seeds' spread); the refined minus DT on "
+                  f"the same seeds beside it. Last checkpoint: the curve's episodes; fresh: the {FINAL_EPISODES} "
+                  "fresh episodes (the bypass there is recorded from session 20 on, so fewer seeds may have it). "
+                  "Found after the fact (the refiner is the method): read as a diagnostic, not a recipe.", "",
+                  "| algorithm | dataset | seeds | last: bypassed - DT | last: refined - DT | seeds (fresh) | "
+                  "fresh: bypassed - DT | fresh: refined - DT |", "|---|---|---|---|---|---|---|---|"]
+
+        def cell(g: dict) -> str:
+            return f"{g['gap']:+.1f}" + (f" ± {g['se']:.1f}" if np.isfinite(g["se"]) else "") if g["seeds"] else "—"
+
+        for algo, ds, g in bypass_rows:
+            lines.append(f"| {LABELS.get(algo, algo)} | {ds} | {','.join(map(str, g['last']['seeds'])) or '—'} | "
+                         f"{cell(g['last'])} | {cell(g['last_refined'])} | "
+                         f"{','.join(map(str, g['fresh']['seeds'])) or '—'} | {cell(g['fresh'])} | "
+                         f"{cell(g['fresh_refined'])} |")
         lines.append("")
     pooled = refiner_pairs(sel)
     if pooled:

@@ -597,3 +597,30 @@ def test_a_curve_point_records_the_refiner_bypassed_on_the_same_episodes(study):
     assert seen == [None, refiner]
     assert calls == [(10, 10_000, 3611.0, True, True), (10, 10_000, 3611.0, True, False),
                      (10, 10_000, 3611.0, True, True)]  # (last: acting without a refiner)
+
+
+def test_bypass_gaps_pair_the_coarse_head_with_dt_over_the_seeds_both_have(study):
+    """The coarse head's score minus DT's (and the refined one's over the same runs) at the last checkpoint and on
+    fresh episodes, each over the seeds where both numbers exist; checked against means written out by hand."""
+    def dt(seed, last, fresh=None):
+        return {"algo": "dt", "dataset": "hmr", "seed": seed, "normalized_mean": last,
+                **({"final_eval": {"normalized_mean": fresh}} if fresh is not None else {})}
+
+    def ours(seed, last, bypassed, fresh=None, fresh_bypassed=None):
+        final = {} if fresh is None else {"final_eval": {"normalized_mean": fresh,
+                                                         **({"coarse_only_normalized_mean": fresh_bypassed}
+                                                            if fresh_bypassed is not None else {})}}
+        return {"algo": "drdt3_end", "dataset": "hmr", "seed": seed, "normalized_mean": last,
+                **({"coarse_only_normalized_mean": bypassed} if bypassed is not None else {}), **final}
+
+    runs = [dt(0, 20, 22), dt(1, 30, 31), dt(2, 40, 44), dt(4, 99),
+            ours(0, 25, 41, 26), ours(1, 35, None, 30, 45), ours(2, 30, 60, 33, 52), ours(3, 70, 80, 70, 80)]
+    g = study.bypass_gaps(runs, "hmr", "drdt3_end")
+    assert g["last"]["seeds"] == [0, 2] and g["last"]["gap"] == pytest.approx((41 + 60) / 2 - (20 + 40) / 2)
+    assert g["last"]["se"] == pytest.approx(np.sqrt(np.var([41, 60], ddof=1) / 2 + np.var([20, 40], ddof=1) / 2))
+    assert g["last_refined"]["seeds"] == [0, 2] and g["last_refined"]["gap"] == pytest.approx((25 + 30) / 2 - 30)
+    assert g["fresh"]["seeds"] == [1, 2] and g["fresh"]["gap"] == pytest.approx((45 + 52) / 2 - (31 + 44) / 2)
+    assert g["fresh_refined"]["gap"] == pytest.approx((30 + 33) / 2 - (31 + 44) / 2)
+    one = study.bypass_gaps([r for r in runs if r["seed"] != 2], "hmr", "drdt3_end")
+    assert one["last"]["seeds"] == [0] and np.isnan(one["last"]["se"])
+    assert study.bypass_gaps(runs, "hmr", "dt3")["last"]["seeds"] == []
