@@ -384,7 +384,8 @@ def final_evaluation(model, spec: dict) -> dict:
 
 
 def normalise_final_eval(final: dict) -> dict:
-    """``final`` (from :func:`final_evaluation`) with ``normalized_mean`` (and ``stochastic_normalized_mean``)
+    """``final`` (from :func:`final_evaluation`) with ``normalized_mean`` (and ``stochastic_normalized_mean``,
+    ``coarse_only_normalized_mean`` where it has those returns)
     and ``normalized_se``: the standard error of that mean from its episodes' spread (the evaluation's own error)."""
     scores = normalise(final["returns"])
     final.update(normalized_mean=float(scores.mean()), normalized_se=float(scores.std(ddof=1) / np.sqrt(len(scores))))
@@ -436,6 +437,8 @@ def backfill_final_eval(path: Path, grid: str) -> None:
             continue
         if final is None:
             rec["final_eval"] = normalise_final_eval(final_evaluation(model, rec))
+        elif model.policy.refiner is None:
+            continue  # (a DRDT3 built without a refiner: nothing to bypass)
         else:
             fresh = {**rec, "eval_episodes": final["episodes"], "eval_seed": final["eval_seed"]}
             with refiner_bypassed(model):

@@ -535,19 +535,21 @@ def test_final_eval_table_rows_for_the_bypass_cover_only_the_runs_that_have_it(s
 def test_backfill_adds_the_bypass_to_earlier_final_evaluations_on_the_same_episodes(study, tmp_path):
     """A DRDT3 run evaluated before session 20 gains ``coarse_only_returns`` alone (its refined returns kept), on
     its own episodes; a DT run and a run that has it are not loaded; a run without a final evaluation gets all."""
-    final = lambda: {"episodes": 100, "eval_seed": 20_000, "returns": [1000.0] * 100}  # noqa: E731
+    # (an earlier evaluation of other episodes than today's FINAL_EPISODES / FINAL_SEED: the bypass follows it)
+    final = lambda: {"episodes": 50, "eval_seed": 30_000, "returns": [1000.0] * 50}  # noqa: E731
     base = {"dataset": "hopper-medium", "target_return": 3611.0, "normalized_mean": 30.0, "eval_episodes": 10,
             "eval_seed": 10_000}
     runs = [{**base, "algo": "drdt3", "seed": 0, "final_eval": final()},
             {**base, "algo": "dt", "seed": 1, "final_eval": final()},
             {**base, "algo": "drdt3", "seed": 2, "final_eval": {**final(), "coarse_only_returns": [5.0] * 100}},
-            {**base, "algo": "drdt3", "seed": 3}]
+            {**base, "algo": "drdt3", "seed": 3},
+            {**base, "algo": "drdt3", "seed": 5, "final_eval": final()}]
     loaded, calls, saved = [], [], []
 
     def fake_model(rec, grid):
         loaded.append(rec["seed"])
         model = mock.Mock()
-        model.policy.refiner = object()
+        model.policy.refiner = None if rec["seed"] == 5 else object()  # (seed 5: a DRDT3 built without one)
         return model
 
     def fake_evaluate(model, spec, target, deterministic=True):
@@ -559,10 +561,10 @@ def test_backfill_adds_the_bypass_to_earlier_final_evaluations_on_the_same_episo
             mock.patch.object(study, "_evaluate", fake_evaluate), \
             mock.patch.object(study, "append_run", lambda path, rec: saved.append(rec)):
         study.backfill_final_eval(tmp_path / "scores.json", "main")
-    assert loaded == [0, 3] and [r["seed"] for r in saved] == [0, 3]
-    assert calls[0] == (100, 20_000, True, True)
-    assert saved[0]["final_eval"]["returns"] == [1000.0] * 100
-    assert saved[0]["final_eval"]["coarse_only_returns"] == [2000.0] * 100
+    assert loaded == [0, 3, 5] and [r["seed"] for r in saved] == [0, 3]
+    assert calls[0] == (50, 30_000, True, True) and len(calls) == 4  # (then seed 3's three evaluations)
+    assert saved[0]["final_eval"]["returns"] == [1000.0] * 50
+    assert saved[0]["final_eval"]["coarse_only_returns"] == [2000.0] * 50
     assert "coarse_only_normalized_mean" in saved[0]["final_eval"]
     assert {"returns", "stochastic_returns", "coarse_only_returns"} <= saved[1]["final_eval"].keys()
     assert runs[2]["final_eval"]["coarse_only_returns"] == [5.0] * 100
