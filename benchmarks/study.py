@@ -604,14 +604,21 @@ def _paired_gap(runs: list[dict], dataset: str, sides: tuple[tuple[str, object],
 def bypass_gaps(runs: list[dict], dataset: str, algo: str, ref: str = "dt") -> dict:
     """``algo`` acting with its coarse action alone (the refiner bypassed) minus ``ref`` (acting as trained), and
     ``algo`` refined minus ``ref`` over the same runs (those that have the bypass), at the last checkpoint (the
-    curve's episodes: ``last`` and ``last_refined``) and on the final model's fresh episodes (``fresh``,
-    ``fresh_refined``): :func:`_paired_gap` dicts."""
+    curve's episodes: ``last`` and ``last_refined``), on the final model's fresh episodes (``fresh``,
+    ``fresh_refined``) and by the mean of the last 3 checkpoints (``tail``, ``tail_refined``: runs whose last 3
+    curve points all have it): :func:`_paired_gap` dicts."""
     def final(key: str):
         return lambda r: r.get("final_eval", {}).get(key)
 
+    def tail_bypassed(r: dict, tail: int = 3):  # (curves record the bypass from session 20 on)
+        points = r["curve"][-tail:]
+        return float(np.mean([p["coarse_only_normalized_mean"] for p in points])) if len(points) == tail and all(
+            "coarse_only_normalized_mean" in p for p in points) else None
+
     out = {}
     for name, bypassed, refined in (("last", lambda r: r.get("coarse_only_normalized_mean"), last_score),
-                                    ("fresh", final("coarse_only_normalized_mean"), final("normalized_mean"))):
+                                    ("fresh", final("coarse_only_normalized_mean"), final("normalized_mean")),
+                                    ("tail", tail_bypassed, tail_mean)):
         out[name] = _paired_gap(runs, dataset, ((algo, bypassed), (ref, refined)))
         only_with_bypass = lambda r, b=bypassed, v=refined: v(r) if b(r) is not None else None  # noqa: E731
         out[f"{name}_refined"] = _paired_gap(runs, dataset, ((algo, only_with_bypass), (ref, refined)))
@@ -870,10 +877,12 @@ def write_report(runs: list[dict], grid: str) -> None:
                   "The same final models as trained, acting with DT3's coarse action alone, against DT as trained, "
                   "over the seeds both have (± one standard error from the seeds' spread); the refined minus DT on "
                   f"the same seeds beside it. Last checkpoint: the curve's episodes; fresh: the {FINAL_EPISODES} "
-                  "fresh episodes (the bypass there is recorded from session 20 on, so fewer seeds may have it). "
+                  "fresh episodes; mean of last 3: the last three checkpoints (the bypass on fresh episodes and "
+                  "on every checkpoint is recorded from session 20 on, so fewer seeds may have them). "
                   "Found after the fact (the refiner is the method): read as a diagnostic, not a recipe.", "",
                   "| algorithm | dataset | seeds | last: bypassed - DT | last: refined - DT | seeds (fresh) | "
-                  "fresh: bypassed - DT | fresh: refined - DT |", "|---|---|---|---|---|---|---|---|"]
+                  "fresh: bypassed - DT | fresh: refined - DT | seeds (mean of last 3) | last 3: bypassed - DT | "
+                  "last 3: refined - DT |", "|---|---|---|---|---|---|---|---|---|---|---|"]
 
         def cell(g: dict) -> str:
             return f"{g['gap']:+.1f}" + (f" ± {g['se']:.1f}" if np.isfinite(g["se"]) else "") if g["seeds"] else "—"
@@ -882,7 +891,8 @@ def write_report(runs: list[dict], grid: str) -> None:
             lines.append(f"| {LABELS.get(algo, algo)} | {ds} | {','.join(map(str, g['last']['seeds'])) or '—'} | "
                          f"{cell(g['last'])} | {cell(g['last_refined'])} | "
                          f"{','.join(map(str, g['fresh']['seeds'])) or '—'} | {cell(g['fresh'])} | "
-                         f"{cell(g['fresh_refined'])} |")
+                         f"{cell(g['fresh_refined'])} | {','.join(map(str, g['tail']['seeds'])) or '—'} | "
+                         f"{cell(g['tail'])} | {cell(g['tail_refined'])} |")
         lines.append("")
     pooled = refiner_pairs(sel)
     if pooled:

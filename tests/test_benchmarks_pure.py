@@ -606,23 +606,35 @@ def test_bypass_gaps_pair_the_coarse_head_with_dt_over_the_seeds_both_have(study
     fresh episodes, each over the seeds where both numbers exist; checked against means written out by hand."""
     def dt(seed, last, fresh=None):
         return {"algo": "dt", "dataset": "hmr", "seed": seed, "normalized_mean": last,
+                "curve": [{"normalized_mean": last + d} for d in (-6, 3, 0)],
                 **({"final_eval": {"normalized_mean": fresh}} if fresh is not None else {})}
 
-    def ours(seed, last, bypassed, fresh=None, fresh_bypassed=None):
+    def ours(seed, last, bypassed, fresh=None, fresh_bypassed=None, curve_bypassed=None):
         final = {} if fresh is None else {"final_eval": {"normalized_mean": fresh,
                                                          **({"coarse_only_normalized_mean": fresh_bypassed}
                                                             if fresh_bypassed is not None else {})}}
-        return {"algo": "drdt3_end", "dataset": "hmr", "seed": seed, "normalized_mean": last,
+        curve = [{"normalized_mean": last + d} for d in (-3, 0, 0)]
+        for point, b in zip(curve, curve_bypassed or []):
+            if b is not None:
+                point["coarse_only_normalized_mean"] = b
+        return {"algo": "drdt3_end", "dataset": "hmr", "seed": seed, "normalized_mean": last, "curve": curve,
                 **({"coarse_only_normalized_mean": bypassed} if bypassed is not None else {}), **final}
 
     runs = [dt(0, 20, 22), dt(1, 30, 31), dt(2, 40, 44), dt(4, 99),
-            ours(0, 25, 41, 26), ours(1, 35, None, 30, 45), ours(2, 30, 60, 33, 52), ours(3, 70, 80, 70, 80)]
+            ours(0, 25, 41, 26, curve_bypassed=[None, 40, 41]), ours(1, 35, None, 30, 45, curve_bypassed=[30, 36, 39]),
+            ours(2, 30, 60, 33, 52, curve_bypassed=[50, 55, 60]), ours(3, 70, 80, 70, 80, curve_bypassed=[1, 2, 3])]
     g = study.bypass_gaps(runs, "hmr", "drdt3_end")
     assert g["last"]["seeds"] == [0, 2] and g["last"]["gap"] == pytest.approx((41 + 60) / 2 - (20 + 40) / 2)
     assert g["last"]["se"] == pytest.approx(np.sqrt(np.var([41, 60], ddof=1) / 2 + np.var([20, 40], ddof=1) / 2))
     assert g["last_refined"]["seeds"] == [0, 2] and g["last_refined"]["gap"] == pytest.approx((25 + 30) / 2 - 30)
     assert g["fresh"]["seeds"] == [1, 2] and g["fresh"]["gap"] == pytest.approx((45 + 52) / 2 - (31 + 44) / 2)
     assert g["fresh_refined"]["gap"] == pytest.approx((30 + 33) / 2 - (31 + 44) / 2)
+    # the mean of the last 3 only where all three checkpoints have the bypass (seed 0's first lacks it)
+    dt_tail = {s: last + (-6 + 3 + 0) / 3 for s, last in ((1, 30), (2, 40))}
+    assert g["tail"]["seeds"] == [1, 2]
+    assert g["tail"]["gap"] == pytest.approx((np.mean([30, 36, 39]) + np.mean([50, 55, 60])) / 2 - np.mean(
+        list(dt_tail.values())))
+    assert g["tail_refined"]["gap"] == pytest.approx((35 - 1 + 30 - 1) / 2 - np.mean(list(dt_tail.values())))
     one = study.bypass_gaps([r for r in runs if r["seed"] != 2], "hmr", "drdt3_end")
     assert one["last"]["seeds"] == [0] and np.isnan(one["last"]["se"])
     assert study.bypass_gaps(runs, "hmr", "dt3")["last"]["seeds"] == []
