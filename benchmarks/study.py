@@ -215,6 +215,8 @@ GRIDS: dict[str, dict] = {
         # the end-aligned DRDT3s act better with their coarse action alone on medium-replay (35.1 and 41.5 at the
         # last checkpoints, refined 33.9 and 32.3; DT 25.4): DT3 with the same windows, the control for that
         ("dt3_end", _HMR, 0),
+        # session 21 (a Zen 5 with AVX512-BF16, 3-4x the Zen 2's steps per second): the control at the goal's 3 seeds
+        *[("dt3_end", _HMR, s) for s in (1, 2)],
     ]),
     # session 17: the end-aligned windows on hopper-medium, against DT on the same build of the data. The seeded
     # hopper-medium rollouts come out different on the AMD CPUs (normalised mean 47.5 against the Intel build's
@@ -225,6 +227,14 @@ GRIDS: dict[str, dict] = {
         *[("drdt3", _HM, s) for s in (0, 1, 2)],
         # session 19: the recipe that led on medium-replay (end-aligned windows + the refiner that sees the state)
         *[("drdt3_end_state", _HM, s) for s in (0, 1, 2)],
+    ]),
+    # session 21: the goal's third clause (never below DT on hopper-medium-expert) for the recipe that led on
+    # medium-replay, which had never run there. medium-expert is medium + expert, and its medium half is the AMD
+    # build (the same 479 episodes as ``amd_hm``'s), so this is a table of its own too
+    # (``--out benchmarks/results/amd_hme/scores.json``), DT trained beside it on the same machine and precision
+    "amd_hme": dict(steps=20_000, eval_every=2000, runs=[
+        *[(a, _HME, 0) for a in ("dt", "drdt3_end_state", "drdt3", "dt3")],
+        *[(a, _HME, s) for s in (1, 2) for a in ("dt", "drdt3_end_state")],
     ]),
 }
 
