@@ -227,6 +227,9 @@ GRIDS: dict[str, dict] = {
         *[("drdt3", _HM, s) for s in (0, 1, 2)],
         # session 19: the recipe that led on medium-replay (end-aligned windows + the refiner that sees the state)
         *[("drdt3_end_state", _HM, s) for s in (0, 1, 2)],
+        # session 21: DT3 with end-aligned windows ended 19.8 above DT on medium-replay at seed 0 (42.6 against
+        # 22.8): the same control on hopper-medium
+        *[("dt3_end", _HM, s) for s in (0, 1, 2)],
     ]),
     # session 21: the goal's third clause (never below DT on hopper-medium-expert) for the recipe that led on
     # medium-replay, which had never run there. medium-expert is medium + expert, and its medium half is the AMD
