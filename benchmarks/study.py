@@ -238,6 +238,8 @@ GRIDS: dict[str, dict] = {
     "amd_hme": dict(steps=20_000, eval_every=2000, runs=[
         *[(a, _HME, 0) for a in ("dt", "drdt3_end_state", "drdt3", "dt3")],
         *[(a, _HME, s) for s in (1, 2) for a in ("dt", "drdt3_end_state")],
+        # the paper's recipe ended 19.5 above DT here at seed 0 (88.2 against 68.7; on the Intel build: 65.4 below)
+        *[("drdt3", _HME, s) for s in (1, 2)],
     ]),
 }
 
