@@ -4,6 +4,7 @@ header of every run's record."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -52,6 +53,17 @@ def fixed_windows(model, n: int):
     batch = model.setup_dataset().sample(n, model.context_len, rng=np.random.default_rng(12345))
     model.policy.set_training_mode(False)
     return model.policy.batch_to_tensors(batch)
+
+
+@contextlib.contextmanager
+def refiner_bypassed(model) -> Iterator:
+    """Within the block ``model`` acts with its coarse actions alone (its refiner detached, put back after, also
+    when the block raises)."""
+    refiner, model.policy.refiner = model.policy.refiner, None
+    try:
+        yield model
+    finally:
+        model.policy.refiner = refiner
 
 
 def window_diagnostics(model, n: int = 4096) -> dict:

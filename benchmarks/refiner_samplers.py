@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import DATASETS, fixed_windows  # noqa: E402
+from common import DATASETS, fixed_windows, refiner_bypassed  # noqa: E402
 
 
 def ddim_chain(refiner, condition, a_start):
@@ -226,15 +226,12 @@ def act_scores(model, probe_net, episodes: int) -> dict:
         env = make_eval_env(min(episodes, 10), FINAL_SEED)
         return float(normalise(evaluate(model, env, episodes, target_returns=[model.target_return])[0].returns).mean())
 
-    refiner, policy.refiner = policy.refiner, None
-    try:
+    with refiner_bypassed(model):
         coarse = score()
         # (the eager fast path computes DRDT3's own action from prepared weights: off, so that `act` is what acts)
         with mock.patch.object(sb3_drdt3.policies, "fast_actor", lambda p: None), \
                 mock.patch.object(policy, "act", probe_act):
             probe = score()
-    finally:
-        policy.refiner = refiner
     return {"episodes": episodes, "eval_seed": FINAL_SEED, "coarse": coarse, "probe_coarse_state": probe}
 
 

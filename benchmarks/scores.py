@@ -55,6 +55,7 @@ from common import (  # noqa: E402
     make_eval_env,
     normalise,
     recorded_run,
+    refiner_bypassed,
     save_runs,
     window_diagnostics,
 )
@@ -149,12 +150,9 @@ def run_ours(spec: dict) -> dict:
     }
     if model.policy.refiner is not None:
         # The same trained model, acting with its coarse (DT3 head) actions: is the refiner helping?
-        refiner, model.policy.refiner = model.policy.refiner, None
-        try:
+        with refiner_bypassed(model):
             coarse = evaluate(model, make_eval_env(n_envs, spec["eval_seed"]), spec["eval_episodes"],
                               target_returns=[spec["target_return"]])[0]
-        finally:
-            model.policy.refiner = refiner
         record["coarse_only_returns"] = coarse.returns.tolist()
         record["coarse_only_normalized_mean"] = float(normalise(coarse.returns).mean())
     return record

@@ -38,7 +38,6 @@ or directly in the checkout::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import fcntl
 import json
 import os
@@ -66,6 +65,7 @@ from common import (  # noqa: E402
     make_eval_env,
     normalise,
     recorded_run,
+    refiner_bypassed,
     save_runs,
     window_diagnostics,
 )
@@ -361,16 +361,6 @@ def run_ours(spec: dict) -> dict:
     return record
 
 
-@contextlib.contextmanager
-def refiner_bypassed(model):
-    """Within the block ``model`` acts with its coarse actions alone (its refiner detached, put back after)."""
-    refiner, model.policy.refiner = model.policy.refiner, None
-    try:
-        yield model
-    finally:
-        model.policy.refiner = refiner
-
-
 def curve_point(model, spec: dict, step: int) -> dict:
     """One checkpoint of the learning curve: the curve's episodes at the run's target (``returns``), the action
     diagnostics on the fixed windows and, with a refiner, the same episodes with it bypassed
@@ -588,17 +578,15 @@ def final_eval_gap(runs: list[dict], dataset: str, algos: tuple[str, str]) -> di
     with s the seeds' sample std (as :func:`gap_noise` from 3 seeds; from 2 seeds too here, where it is rough; NaN
     for 1), and ``eval_se``, what the evaluation alone contributes to it, from the episodes' spread:
     sqrt(sum over algorithms and seeds of the runs' ``normalized_se``^2) / n (the two combine in quadrature)."""
-    have = [r for r in runs if "final_eval" in r]
-    seeds = sorted(set.intersection(*({r["seed"] for r in _per_seed(have, a, dataset)} for a in algos)))
-    if not seeds:
+    def score(r: dict) -> float | None:
+        return final_score(r) if "final_eval" in r else None
+
+    g = _paired_gap(runs, dataset, ((algos[0], score), (algos[1], score)))
+    if not g["seeds"]:
         return {"seeds": [], "gap": float("nan"), "se": float("nan"), "eval_se": float("nan")}
-    paired = {a: [r for r in _per_seed(have, a, dataset) if r["seed"] in seeds] for a in algos}
-    scores = {a: [final_score(r) for r in rs] for a, rs in paired.items()}
-    n = len(seeds)
-    se = float(np.sqrt(sum(np.var(v, ddof=1) / n for v in scores.values()))) if n >= 2 else float("nan")
-    eval_se = float(np.sqrt(sum(r["final_eval"]["normalized_se"] ** 2 for rs in paired.values() for r in rs)) / n)
-    return {"seeds": seeds, "gap": float(np.mean(scores[algos[0]]) - np.mean(scores[algos[1]])), "se": se,
-            "eval_se": eval_se}
+    paired = [r for a in algos for r in _per_seed(runs, a, dataset) if r["seed"] in g["seeds"] and "final_eval" in r]
+    eval_se = float(np.sqrt(sum(r["final_eval"]["normalized_se"] ** 2 for r in paired)) / len(g["seeds"]))
+    return {"seeds": g["seeds"], "gap": g["gap"], "se": g["se"], "eval_se": eval_se}
 
 
 def _paired_gap(runs: list[dict], dataset: str, sides: tuple[tuple[str, object], tuple[str, object]]) -> dict:
@@ -1123,6 +1111,7 @@ def main() -> None:
     RUNS = args.runs_dir.resolve()
     os.environ["SB3_DRDT3_STUDY_RUNS"] = str(RUNS)  # (the spawned workers import this module afresh)
     RESULTS = args.out.resolve().parent  # tables, plots and commits go next to the results file
+    RESULTS.mkdir(parents=True, exist_ok=True)  # (a new grid's own folder, e.g. results/amd_hme)
     cfg = GRIDS[args.grid]
     if args.backfill_conditioning:
         backfill_conditioning(args.out, args.grid)
