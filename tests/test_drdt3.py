@@ -634,6 +634,28 @@ def test_compiled_policy_acts_like_the_eager_one(episodes):
     np.testing.assert_allclose(compiled, eager, atol=1e-5, rtol=0)
 
 
+def test_compiled_policy_samples_for_a_second_number_of_envs(episodes):
+    """A compiled policy that acts for a second number of envs is recompiled with a symbolic batch size; the
+    paper's stochastic sampler must still draw its noise there (it once failed to trace), and the deterministic
+    actions must match the eager policy's."""
+    model = make_model(episodes)
+    model.learn(30)
+    obs = np.random.default_rng(0).normal(size=(5, 2)).astype(np.float32)
+    starts = np.ones(5, bool)
+    eager = {n: model.predict(obs[:n], None, starts[:n], deterministic=True)[0] for n in (1, 3, 5)}
+
+    th._dynamo.reset()
+    model.policy.compile(backend=lambda gm, example_inputs: gm.forward)  # (dynamo only: fast)
+    try:
+        for n in (1, 3, 5):
+            np.testing.assert_allclose(model.predict(obs[:n], None, starts[:n], deterministic=True)[0], eager[n],
+                                       atol=1e-5, rtol=0)
+            draws = [model.predict(obs[:n], None, starts[:n], deterministic=False)[0] for _ in range(2)]
+            assert draws[0].shape == (n, 1) and not np.array_equal(draws[0], draws[1])
+    finally:
+        th._dynamo.reset()
+
+
 def predict_sequence(model, obs: np.ndarray, rewards: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """Deterministic actions ``(T, n_envs)`` of a predict loop over ``obs (T, n_envs, 2)``, ``rewards
     (T, n_envs)`` (the previous step's) and ``starts (T, n_envs)``."""

@@ -145,7 +145,10 @@ class DiffusionRefiner(nn.Module):
         else:
             # z[0] starts the chain; z[idx] (idx = 1..N-1) is added after reverse step idx.
             if noise is None:
-                noise = torch.randn((N, *shape), generator=generator, device=coarse.device, dtype=coarse.dtype)
+                # (generator=None spelled out picks randn's generator overload, which dynamo cannot trace with a
+                # symbolic batch size: a compiled policy acting for a second number of envs would fail)
+                draw = {} if generator is None else {"generator": generator}
+                noise = torch.randn((N, *shape), device=coarse.device, dtype=coarse.dtype, **draw)
             z = noise
             a = z[0]
         for idx in reversed(range(N)):
